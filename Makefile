@@ -1,0 +1,71 @@
+# lb_consensus: one-command set-up, tests, demo. `make help` lists the targets.
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMPS := $(VENV)/.lb_stamps
+# Each test run gets its own DDS domain unless the caller chose one (0-101 are valid).
+ifndef ROS_DOMAIN_ID
+ROS_DOMAIN_ID := $(shell echo $$(( ($$$$ % 90) + 10 )))
+endif
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+PYTEST_ARGS ?=
+
+MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg) \
+	scripts/build_msgs.py
+PKG_SOURCES := setup.py setup.cfg package.xml
+
+.PHONY: help setup test demo colcon-check clean lock
+
+help:
+	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
+	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
+	@echo 'make demo          set up if needed, then run the demo (output under runs/demo/)'
+	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
+	@echo 'make clean         remove $(VENV), build and run outputs'
+
+setup: $(STAMPS)/pkg
+
+$(STAMPS)/venv:
+	@scripts/check_prereqs.sh $(PYTHON)
+	@echo 'setup: creating $(VENV) with $(PYTHON)'
+	$(PYTHON) -m venv $(VENV)
+	@mkdir -p $(STAMPS) && touch $@
+
+$(STAMPS)/deps: requirements.lock $(STAMPS)/venv
+	@echo 'setup: installing pinned dependencies (requirements.lock)'
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements.lock
+	@touch $@
+
+$(STAMPS)/msgs: $(MSG_SOURCES) $(STAMPS)/deps
+	@scripts/check_prereqs.sh $(PYTHON)
+	@echo 'setup: building lb_consensus_msgs (cmake) into $(VENV)'
+	$(PY) scripts/build_msgs.py
+	@touch $@
+
+$(STAMPS)/pkg: $(PKG_SOURCES) $(STAMPS)/msgs
+	@echo 'setup: installing lb_consensus (editable) into $(VENV)'
+	$(PY) -m pip install --disable-pip-version-check -q --no-deps --no-build-isolation -e .
+	@touch $@
+	@echo 'setup: done'
+
+test: setup
+	@echo "test: ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) ROS_AUTOMATIC_DISCOVERY_RANGE=$$ROS_AUTOMATIC_DISCOVERY_RANGE"
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(PY) -m pytest $(PYTEST_ARGS)
+
+demo: setup
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(VENV)/bin/lb-demo-exchange --out runs/demo
+
+colcon-check: setup
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements-colcon.lock
+	scripts/colcon_check.sh $(VENV)
+
+# Rebuild requirements.lock from requirements.in in a scratch venv (needs the registry).
+lock:
+	rm -rf /tmp/lb_lock_venv && $(PYTHON) -m venv /tmp/lb_lock_venv
+	/tmp/lb_lock_venv/bin/pip install -q -r requirements.in
+	( sed -n '1,2p' requirements.lock; /tmp/lb_lock_venv/bin/python scripts/freeze_lock.py ) > requirements.lock.new
+	mv requirements.lock.new requirements.lock
+
+clean:
+	rm -rf $(VENV) build install log runs .pytest_cache *.egg-info

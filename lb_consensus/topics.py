@@ -1,0 +1,37 @@
+"""Topic names of an lb_consensus system: one place, so nodes, tools and tests agree."""
+
+from __future__ import annotations
+
+__all__ = [
+    'ARRIVALS_TOPIC', 'ARRIVAL_ACK_TOPIC', 'TOPOLOGY_TOPIC',
+    'load_topic', 'transfer_topic', 'transfer_ack_topic', 'completed_topic', 'delay_topic',
+]
+
+TOPOLOGY_TOPIC = 'lb/topology'
+ARRIVALS_TOPIC = 'lb/arrivals'
+ARRIVAL_ACK_TOPIC = 'lb/arrival_ack'
+
+
+def load_topic(agent_id: int) -> str:
+    """Topic on which agent ``agent_id`` publishes its LoadStamped every tick."""
+    return f'lb/agent_{agent_id}/load'
+
+
+def transfer_topic(receiver: int) -> str:
+    """Topic on which agent ``receiver`` takes JobTransfer messages addressed to it."""
+    return f'lb/agent_{receiver}/transfer'
+
+
+def transfer_ack_topic(sender: int) -> str:
+    """Topic on which agent ``sender`` takes the TransferAck for its transfers."""
+    return f'lb/agent_{sender}/transfer_ack'
+
+
+def completed_topic(agent_id: int) -> str:
+    """Topic on which agent ``agent_id`` reports the ids of the jobs it completed."""
+    return f'lb/agent_{agent_id}/completed'
+
+
+def delay_topic(agent_id: int) -> str:
+    """Topic on which agent ``agent_id`` reports the delays it observed on its links."""
+    return f'lb/agent_{agent_id}/delay'

@@ -1,0 +1,34 @@
+"""ament_python package lb_consensus: one setup for colcon (ROS 2 install) and pip (the venv)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'lb_consensus'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    package_data={package_name: ['py.typed']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools', 'numpy', 'pyyaml'],
+    extras_require={'test': ['pytest', 'hypothesis']},
+    zip_safe=True,
+    maintainer='lb_consensus developers',
+    maintainer_email='lb-consensus@example.org',
+    description='Networked load balancing by approximate consensus over ROS 2.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            # ROS 2 node executables (ros2 run lb_consensus <name>)
+            'load_agent = lb_consensus.nodes.load_agent:main',
+            # command-line tools
+            'lb-demo-exchange = lb_consensus.demo_exchange:main',
+        ],
+    },
+)
