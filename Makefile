@@ -57,7 +57,9 @@ demo: setup
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(VENV)/bin/lb-demo-exchange --out runs/demo
 
 colcon-check: setup
-	$(PY) -m pip install --disable-pip-version-check -q -r requirements-colcon.lock
+	@echo 'colcon-check: installing colcon (requirements-colcon.lock)'
+	@set -o pipefail; $(PY) -m pip install --disable-pip-version-check -q -r requirements-colcon.lock \
+	  2>&1 | { grep -v "^WARNING: Location '.*' is ignored: it is neither a file nor a directory" || true; }
 	scripts/colcon_check.sh $(VENV)
 
 # Rebuild requirements.lock from requirements.in in a scratch venv (needs the registry).
