@@ -15,13 +15,15 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 	scripts/build_msgs.py
 PKG_SOURCES := setup.py setup.cfg package.xml
 
-.PHONY: help setup test demo colcon-check clean lock
+.PHONY: help setup test demo colcon-check clean lock bench-sim paper
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
 	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
 	@echo 'make demo          set up if needed, then run the demo (output under runs/demo/)'
 	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
+	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
+	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
 	@echo 'make clean         remove $(VENV), build and run outputs'
 
 setup: $(STAMPS)/pkg
@@ -61,6 +63,12 @@ colcon-check: setup
 	@set -o pipefail; $(PY) -m pip install --disable-pip-version-check -q -r requirements-colcon.lock \
 	  2>&1 | { grep -v "^WARNING: Location '.*' is ignored: it is neither a file nor a directory" || true; }
 	scripts/colcon_check.sh $(VENV)
+
+bench-sim: setup
+	$(PY) bench/bench_sim.py --out runs/bench/sim.json
+
+paper: setup
+	$(PY) scripts/paper_figures.py --out runs/paper
 
 # Rebuild requirements.lock from requirements.in in a scratch venv (needs the registry).
 lock:

@@ -29,6 +29,8 @@ setup(
             'load_agent = lb_consensus.nodes.load_agent:main',
             # command-line tools
             'lb-demo-exchange = lb_consensus.demo_exchange:main',
+            'lb-theory = lb_consensus.theory_cli:main',
+            'lb-sim = lb_consensus.sim_cli:main',
         ],
     },
 )
