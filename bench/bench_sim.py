@@ -1,0 +1,175 @@
+"""Simulator benchmark: fluid agent-ticks per second and the paper's 1024-agent jobs runs.
+
+    .venv/bin/python bench/bench_sim.py [--out runs/bench/sim.json] [--quick]
+
+(a) fluid (paper) mode on ring_1024 (1024 agents, ring + 1024 random links per tick, normal
+noise, delays 0/1): agent-ticks per second, median of 3 runs, with one and two worker
+processes, beside the one-loop-per-agent pure-Python reference (``sim.reference_fluid``,
+``protocol.local_voting`` per agent) timed on a few ticks; (b) jobs mode on ring_1024 and
+ring_1024_initial (10^6 jobs) with and without redistribution, each case in a subprocess:
+wall seconds, peak RSS (VmHWM) and makespan. Prints the JSON and writes it to --out.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')  # before numpy: no spinning BLAS threads
+
+import argparse  # noqa: E402
+from dataclasses import replace  # noqa: E402
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from lb_consensus.scenario import Arrivals, load_scenario  # noqa: E402
+from lb_consensus.sim import reference_fluid, simulate  # noqa: E402
+
+FLUID_TARGET = 20e6  # agent-ticks per second
+JOBS_WALL_TARGET = 30.0  # seconds per case
+JOBS_RSS_TARGET = 2048.0  # MiB per case
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident set (VmHWM), MiB."""
+    try:
+        for line in Path('/proc/self/status').read_text().splitlines():
+            if line.startswith('VmHWM:'):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def fluid_bench(*, replicas: int, ticks: int, ref_ticks: int, repeats: int) -> dict:
+    """Agent-ticks/s of the fluid mode (1 and 2 workers) and of the per-agent reference."""
+    base = load_scenario(REPO / 'config' / 'ring_1024.yaml')
+    # ring_1024's network, noise and delays; initial queues instead of the 10^6-job stream
+    # (drawing the stream is a fixed set-up cost of ~0.1 s, not a per-tick one)
+    q0 = np.random.default_rng(0).uniform(0.0, 2000.0, base.n)
+    s = base.with_changes(arrivals=Arrivals(), agents=replace(
+        base.agents, initial_queue=tuple(float(v) for v in q0)))
+    work = s.n * replicas * ticks
+    out: dict = {'scenario': 'ring_1024 network, mode paper, initial queues U[0, 2000], '
+                 'no arrival stream', 'agents': s.n, 'replicas': replicas,
+                 'ticks': ticks, 'links': f'ring + {s.links.extra_links} random pairs/tick',
+                 'noise': f'{s.measurement.noise} sigma {s.measurement.sigma_own}',
+                 'delay_probabilities': list(s.measurement.delay_probabilities),
+                 'repeats': repeats}
+    simulate(s, mode='paper', replicas=2, ticks=5, theory=False)  # warm-up
+    for workers in (1, 2):
+        walls = []
+        for _ in range(repeats):
+            res = simulate(s, mode='paper', replicas=replicas, ticks=ticks, record_every=10,
+                           theory=False, workers=workers)
+            walls.append(res.wall_s)
+        med = statistics.median(walls)
+        out[f'workers_{workers}'] = {'wall_s': [round(w, 4) for w in walls],
+                                     'agent_ticks_per_s': work / med}
+        out['final_err'] = res.summary()['final_err']
+    res = simulate(s, mode='paper', replicas=replicas, ticks=ticks, record_every=10,
+                   theory=False, noise_sampling='link')
+    out['per_link_noise_workers_1'] = {'wall_s': round(res.wall_s, 4),
+                                       'agent_ticks_per_s': work / res.wall_s}
+    t0 = time.perf_counter()
+    reference_fluid(s, ticks=ref_ticks, replicas=1)
+    ref_wall = time.perf_counter() - t0
+    ref_rate = s.n * ref_ticks / ref_wall
+    best = max(out['workers_1']['agent_ticks_per_s'], out['workers_2']['agent_ticks_per_s'])
+    out['reference_python'] = {'ticks': ref_ticks, 'replicas': 1, 'wall_s': round(ref_wall, 4),
+                               'agent_ticks_per_s': ref_rate}
+    out['speedup_vs_reference'] = {
+        'workers_1': out['workers_1']['agent_ticks_per_s'] / ref_rate,
+        'workers_2': out['workers_2']['agent_ticks_per_s'] / ref_rate}
+    out['target_agent_ticks_per_s'] = FLUID_TARGET
+    out['pass'] = best >= FLUID_TARGET
+    return out
+
+
+def jobs_case(name: str, redistribution: bool) -> dict:
+    """One jobs-mode run (called in a child process)."""
+    s = load_scenario(REPO / 'config' / f'{name}.yaml')
+    t0 = time.perf_counter()
+    res = simulate(s, mode='jobs', redistribution=redistribution, record_every=10,
+                   theory=False)
+    wall = time.perf_counter() - t0
+    sm = res.summary()
+    return {'scenario': name, 'redistribution': redistribution, 'wall_s': round(wall, 3),
+            'peak_rss_mib': round(_peak_rss_mib(), 1), 'makespan': sm['makespan'],
+            'jobs': sm['jobs'], 'ticks': sm['ticks'], 'final_err': sm['final_err'],
+            'peak_max_dev': sm['peak_max_dev'], 'mean_max_dev': sm['mean_max_dev'],
+            'sojourn': sm.get('sojourn'), 'jobs_moved': float(res.metrics['jobs_moved'][-1, 0]),
+            'conservation_check': _check(res)}
+
+
+def _check(res) -> bool:
+    led = res.engines[0].check()
+    return led.arrived_count == res.jobs and led.in_flight_count == 0
+
+
+def jobs_bench() -> list[dict]:
+    """The four paper cases, each in its own process (wall and peak memory per case)."""
+    cases = []
+    for name in ('ring_1024', 'ring_1024_initial'):
+        for red in (True, False):
+            proc = subprocess.run(
+                [sys.executable, __file__, '--case', name, '--redistribution', str(int(red))],
+                capture_output=True, text=True, check=False, cwd=REPO,
+                env={**os.environ, 'OPENBLAS_NUM_THREADS': '1'})
+            if proc.returncode != 0:
+                cases.append({'scenario': name, 'redistribution': red,
+                              'error': proc.stderr.strip().splitlines()[-1:]})
+                continue
+            case = json.loads(proc.stdout)
+            case['pass'] = (case['wall_s'] < JOBS_WALL_TARGET
+                            and case['peak_rss_mib'] < JOBS_RSS_TARGET
+                            and case['conservation_check'])
+            cases.append(case)
+    return cases
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; JSON on stdout and in --out."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--out', default='runs/bench/sim.json')
+    ap.add_argument('--quick', action='store_true', help='fewer ticks (a smoke run)')
+    ap.add_argument('--case', help=argparse.SUPPRESS)
+    ap.add_argument('--redistribution', type=int, default=1, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.case:
+        print(json.dumps(jobs_case(args.case, bool(args.redistribution))))
+        return 0
+    t0 = time.perf_counter()
+    fluid = fluid_bench(replicas=64, ticks=60 if args.quick else 300,
+                        ref_ticks=1 if args.quick else 3, repeats=1 if args.quick else 3)
+    jobs = [] if args.quick else jobs_bench()
+    report = {
+        'machine': {'cpus': os.cpu_count(), 'python': platform.python_version(),
+                    'numpy': np.__version__, 'processor': platform.processor()},
+        'fluid': fluid,
+        'jobs': jobs,
+        'targets': {'fluid_agent_ticks_per_s': FLUID_TARGET,
+                    'jobs_wall_s': JOBS_WALL_TARGET, 'jobs_peak_rss_mib': JOBS_RSS_TARGET},
+        'pass': bool(fluid['pass'] and all(c.get('pass') for c in jobs)),
+        'bench_wall_s': round(time.perf_counter() - t0, 2),
+    }
+    text = json.dumps(report, indent=2)
+    print(text)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text + '\n')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

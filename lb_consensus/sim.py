@@ -1,0 +1,1029 @@
+"""The stochastic discrete simulator: the local voting protocol run tick by tick.
+
+One tick ``t`` (the same order in both modes):
+
+1. draw the random network and measurements: which links of E_max are open (each with its
+   probability; for ``ring_random`` the ring plus ``extra_links`` random pairs, both
+   directions), a delay ``d ~ p_k`` per open link, and noise on the queue measurements;
+2. measure: agent i's own load ``y_own = (q_i(t) + w_ii) / p_i`` and, per open link j -> i,
+   ``y_nb = (q_j(t - d) + w_ij) / p_j`` (noise is on queue lengths; before t = 0 the history
+   is ``q(0)``);
+3. redistribute: ``paper`` mode (the fluid equations Nat_12) changes each queue by
+   ``p_i u_i`` with ``u = protocol.local_voting_all(...)``; queues are then clipped at 0 and
+   the work clipped is counted. ``jobs`` mode turns each open link's term into a flow of work
+   (``protocol.link_flows``) and moves whole jobs from the tail of the giving queue;
+4. serve: each agent serves ``min(q_i, p_i)`` (the paper's ``-1`` in load units; serving
+   never exceeds the queue);
+5. arrivals of tick ``t + 1`` join the queues, giving ``q(t + 1)``.
+
+So ``q(t)`` holds every job that arrived at ticks ``<= t`` (``q(0)`` includes the jobs that
+arrive at tick 0, e.g. ``arrivals.kind: initial``), and Nat_11's ``z_t`` is our arrivals of
+tick ``t + 1``.
+
+Monte Carlo replicas share one arrival realisation (stream 1 of ``scenario.rng``) and differ
+in the protocol's randomness (stream 0): links, delays and noise, which is what the averaged
+model averages over. The same seed gives bit-identical results.
+
+Metrics, per tick and replica. The balanced load of the network is
+``xbar(t) = sum_i q_i(t) / sum_i p_i`` (the consensus value x* of the averaged model without
+service; with service and arrivals it is the load every agent would have if the present work
+were balanced, which is what the protocol chases). Then
+
+- ``err(t) = sqrt(mean_i (x_i(t) - xbar(t))^2)`` (the paper's Err with ``x* = xbar(t)``),
+- ``max_dev(t) = max_i |x_i(t) - xbar(t)|`` (the paper's |D(t)|),
+- ``queued_work``, ``jobs_in_queue`` (jobs mode), cumulative ``arrived``, ``served``,
+  ``created`` (fluid: ``sum_i p_i u_i``, the work the asymmetric weights ``b = p_j / p_i``
+  create or destroy) and ``clipped`` (fluid: work added by clipping queues at 0);
+  ``total_work = queued + served - arrived`` equals the initial work plus ``created`` plus
+  ``clipped`` (fluid) or the initial work exactly (jobs).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+import json
+import math
+from pathlib import Path
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from lb_consensus import protocol
+from lb_consensus.scenario import MODES, Scenario, ScenarioError
+
+__all__ = [
+    'Jobs', 'SimResult', 'generate_jobs', 'initial_jobs', 'reference_fluid', 'simulate',
+    'NOISE_SAMPLING',
+]
+
+ARRIVAL_STREAM = 1  # scenario.rng stream of the arrivals (shared by modes and replicas)
+INITIAL_JOB_STREAM = 2  # stream that splits initial queues into jobs (jobs mode)
+PROTOCOL_STREAM = 0  # stream of links, delays and noise
+NOISE_SAMPLING = ('auto', 'link', 'agent')
+
+
+# -- jobs: the arrivals, drawn once from the seed -------------------------------------------
+
+@dataclass(frozen=True)
+class Jobs:
+    """A set of jobs sorted by arrival tick: ids 0..J-1 in that order."""
+
+    ticks: np.ndarray  # (J,) int64 arrival tick
+    agents: np.ndarray  # (J,) int64 agent the job arrives at
+    complexities: np.ndarray  # (J,) float64 work units
+
+    @property
+    def count(self) -> int:
+        return len(self.ticks)
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.arange(self.count, dtype=np.int64)
+
+    def work_by_tick(self, ticks: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Tick boundaries into the job arrays and the tick-0 work per agent.
+
+        Returns ``(bounds, z0)``: jobs of tick t are ``bounds[t]:bounds[t + 1]``.
+        """
+        bounds = np.searchsorted(self.ticks, np.arange(ticks + 2), side='left')
+        z0 = np.bincount(self.agents[:bounds[1]], weights=self.complexities[:bounds[1]],
+                         minlength=n)
+        return bounds, z0
+
+
+def generate_jobs(scenario: Scenario) -> Jobs:
+    """The scenario's arriving jobs (ticks, agents, complexities), drawn from the seed.
+
+    ``initial``: ``count`` jobs at tick 0. ``stream``: a Poisson stream with exponential gaps
+    of mean ``mean_interarrival`` starting at ``window[0]``; a job arriving at time s joins
+    at tick ``floor(s)``; the stream stops after ``count`` jobs or after tick ``window[1]``.
+    """
+    arr = scenario.arrivals
+    rng = scenario.rng(ARRIVAL_STREAM)
+    if arr.kind == 'none':
+        empty = np.zeros(0, dtype=np.int64)
+        return Jobs(ticks=empty, agents=empty.copy(), complexities=np.zeros(0))
+    if arr.kind == 'initial':
+        ticks = np.zeros(arr.count, dtype=np.int64)
+    else:
+        times = arr.window[0] + np.cumsum(rng.exponential(arr.mean_interarrival, arr.count))
+        ticks = np.floor(times).astype(np.int64)
+        ticks = ticks[ticks <= arr.window[1]]
+    count = len(ticks)
+    if arr.targets is None:
+        agents = rng.integers(0, scenario.n, count, dtype=np.int64)
+    else:
+        agents = np.asarray(arr.targets, dtype=np.int64)[
+            rng.integers(0, len(arr.targets), count)]
+    complexities = _complexities(rng, arr.complexity, arr.complexity_mean, count)
+    return Jobs(ticks=ticks, agents=agents, complexities=complexities)
+
+
+def initial_jobs(scenario: Scenario) -> Jobs:
+    """The initial queues as jobs (jobs mode): per agent, jobs summing to q_i(0) exactly.
+
+    Complexities follow the arrivals' distribution (exponential or fixed, same mean; mean 1
+    when there are no arrivals); each agent's last job is cut so its queue is exact.
+    """
+    arr = scenario.arrivals
+    rng = scenario.rng(INITIAL_JOB_STREAM)
+    kind = arr.complexity if arr.kind != 'none' else 'exponential'
+    mean = arr.complexity_mean if arr.kind != 'none' else 1.0
+    agents, comps = [], []
+    for i, q0 in enumerate(scenario.agents.initial_queue):
+        if q0 <= 0:
+            continue
+        # enough draws that their sum exceeds q0 with overwhelming probability
+        k = int(q0 / mean * 1.2 + 10 * math.sqrt(q0 / mean + 1) + 10)
+        c = _complexities(rng, kind, mean, k)
+        csum = np.cumsum(c)
+        while csum[-1] < q0:
+            c = np.concatenate([c, _complexities(rng, kind, mean, k)])
+            csum = np.cumsum(c)
+        m = int(np.searchsorted(csum, q0, side='left')) + 1
+        c = c[:m].copy()
+        c[-1] = q0 - (csum[m - 2] if m > 1 else 0.0)
+        c = c[c > 0]
+        agents.append(np.full(len(c), i, dtype=np.int64))
+        comps.append(c)
+    if not comps:
+        empty = np.zeros(0, dtype=np.int64)
+        return Jobs(ticks=empty, agents=empty.copy(), complexities=np.zeros(0))
+    agents_a = np.concatenate(agents)
+    return Jobs(ticks=np.zeros(len(agents_a), dtype=np.int64), agents=agents_a,
+                complexities=np.concatenate(comps))
+
+
+def _complexities(rng: np.random.Generator, kind: str, mean: float, count: int) -> np.ndarray:
+    if kind == 'fixed':
+        return np.full(count, float(mean))
+    return rng.exponential(mean, count)
+
+
+# -- random draws: exact categorical variables from random bits -----------------------------
+
+def _categorical(rng: np.random.Generator, cum: np.ndarray, size: int) -> np.ndarray:
+    """Draw ``d = #{k : U >= cum[k]}`` for U uniform on [0, 1), one per element, exactly.
+
+    ``cum`` has shape (K, 1) (the same thresholds for every element) or (K, size). When
+    every threshold is 0, 1/2 or 1, one random bit per element decides (the configs' delays
+    0/1 with probability 1/2); otherwise a random byte gives U's first 8 bits and only the
+    elements whose byte ties a threshold (about 1 in 256) draw the rest of U.
+    """
+    cum = np.asarray(cum, dtype=float)
+    d = np.zeros(size, dtype=np.uint8)
+    if size == 0 or cum.shape[0] == 0:
+        return d
+    if np.all((cum == 0.0) | (cum == 0.5) | (cum == 1.0)):
+        half = np.unpackbits(np.frombuffer(rng.bytes((size + 7) // 8), dtype=np.uint8),
+                             count=size)  # 1 iff U >= 1/2
+        for c in cum:
+            if c.size == 1:
+                if c[0] == 0.5:
+                    d += half
+                elif c[0] <= 0.0:
+                    d += np.uint8(1)
+            else:
+                d += np.where(c <= 0.0, 1, np.where(c >= 1.0, 0, half)).astype(np.uint8)
+        return d
+    byte = np.frombuffer(rng.bytes(size), dtype=np.uint8)
+    scaled = cum * 256.0
+    floor = np.floor(scaled)
+    tie = np.zeros(size, dtype=bool)
+    # U >= c  <=>  byte + rest >= 256 c: sure when byte > floor(256 c), impossible when
+    # byte < floor(256 c), and on a tie it depends on the rest (unless 256 c is whole)
+    for s, f in zip(scaled, floor):
+        if f.size == 1:
+            whole, fi = bool(s[0] == f[0]), int(f[0])
+            d += byte > fi
+            if whole:
+                d += byte == fi
+            else:
+                tie |= byte == fi
+        else:
+            fi = f.astype(np.int16)
+            eq = byte == fi
+            d += byte > fi
+            d += eq & (s == f)
+            tie |= eq & (s != f)
+    where = np.flatnonzero(tie)
+    if len(where):
+        u = (byte[where] + rng.random(len(where))) / 256.0
+        c = cum if cum.shape[1] == 1 else cum[:, where]
+        d[where] = (u[None, :] >= c).sum(axis=0)
+    return d
+
+
+# -- the network over R replicas: precomputed link arrays and per-tick draws ---------------
+
+@dataclass
+class _Draws:
+    """One tick's random draws for all replicas (flat agent index ``r * n + i``).
+
+    The random extra links are M = R * K pairs (a, b), each bidirectional: link group
+    ``ba`` (b -> a, a hears b) and group ``ab`` (a -> b); per-link arrays of the extra links
+    are (2M,): the first M entries for ``ba``, the next M for ``ab``.
+    """
+
+    open_fixed: np.ndarray | None  # (R*Ef,) bool, None: all fixed links open
+    pair_a: np.ndarray | None  # (M,) flat agent a of each random pair
+    pair_b: np.ndarray | None
+    delay_fixed: np.ndarray | None  # (R*Ef,) uint8, None: no delays
+    delay_extra: np.ndarray | None  # (2M,)
+    noise_own: np.ndarray | float  # (N,) own-queue noise (work units), 'link' sampling
+    noise_fixed: np.ndarray | float  # (R*Ef,) neighbour-queue noise per link
+    noise_extra: np.ndarray | float  # (2M,)
+    noise_agent: np.ndarray | None  # (N,) standard normals, 'agent' sampling
+
+
+@dataclass
+class _Group:
+    """Directed links j -> i of one kind this tick, with everything the protocol needs."""
+
+    src: np.ndarray  # flat source j per link
+    dst: np.ndarray  # flat target i per link
+    b: np.ndarray  # weight b^{ij}
+    invp_src: np.ndarray  # 1 / p_j
+    delay: np.ndarray | None  # uint8 delay per link
+    noise: np.ndarray | float  # neighbour-queue noise per link (work units)
+    open: np.ndarray | None  # bool per link, None: all open
+
+
+class _Network:
+    """Link arrays of E_max for R replicas and the per-tick draws of the random network."""
+
+    def __init__(self, scenario: Scenario, replicas: int, *, noise_sampling: str) -> None:
+        n = scenario.n
+        self.n, self.R, self.N = n, replicas, n * replicas
+        self.rule = scenario.protocol.weights
+        links, meas = scenario.links, scenario.measurement
+        src, dst, prob = links.edge_arrays(n)
+        self.src, self.dst, self.prob = src, dst, prob
+        self.offs = (np.arange(replicas, dtype=np.int64) * n)[:, None]
+        self.src_fixed = (self.offs + src[None, :]).ravel()
+        self.dst_fixed = (self.offs + dst[None, :]).ravel()
+        self.Ef = len(src)
+        self.all_open = bool(np.all(prob >= 1.0))
+        self.open_cum = np.tile(prob, replicas)[None, :]
+        self.K = links.extra_links if links.kind == 'ring_random' else 0
+        # delays: thresholds cum_k = p_0 + ... + p_{k-1}, k = 1..dmax, per-link overrides
+        self.D = meas.max_delay + 1
+        base = np.cumsum(meas.delay_probabilities)[:-1]
+        self.delay_cum_extra = base[:, None]
+        self.delay_cum_fixed = base[:, None]
+        if meas.link_delay_probabilities:
+            per = np.repeat(base[:, None], self.Ef, axis=1)
+            index = {(int(s), int(t)): e for e, (s, t) in enumerate(zip(src, dst))}
+            for s, t, ps in meas.link_delay_probabilities:
+                if (s, t) not in index:
+                    raise ScenarioError(
+                        f'measurement.link_delays: link {s}->{t} is not a fixed link of '
+                        'links (per-link delays apply to the listed links or the ring)')
+                per[:, index[(s, t)]] = np.cumsum(ps)[:-1]
+            self.delay_cum_fixed = np.tile(per, (1, replicas))
+        self.noise_kind = meas.noise
+        self.sigma_own, self.sigma_nb = meas.sigma_own, meas.sigma_neighbor
+        noisy = meas.noise != 'none' and (self.sigma_own > 0 or self.sigma_nb > 0)
+        if noise_sampling not in NOISE_SAMPLING:
+            raise ValueError(f'noise_sampling: {noise_sampling!r} is not allowed; expected '
+                             f'one of {", ".join(NOISE_SAMPLING)}')
+        if noise_sampling == 'agent' and noisy and meas.noise != 'normal':
+            raise ValueError("noise_sampling='agent' needs normal noise (a sum of normals is "
+                             f'normal); the scenario has {meas.noise!r}')
+        self.noisy = noisy
+        self.aggregate = noisy and noise_sampling in ('agent', 'auto') and \
+            meas.noise == 'normal'
+        # the fast control needs no per-link noise: none, or normal noise drawn per agent
+        self.fast = noise_sampling != 'link' and (not noisy or self.aggregate)
+        self.set_productivity(np.asarray(scenario.agents.productivity, dtype=float))
+
+    def set_productivity(self, p: np.ndarray) -> None:
+        """Recompute everything that depends on p (once, or per tick for a p profile)."""
+        self.p = p
+        self.p_flat = np.tile(p, self.R)
+        self.invp = 1.0 / p
+        self.invp_flat = np.tile(self.invp, self.R)
+        b = protocol.edge_weights(self.rule, p[self.src], p[self.dst])
+        self.b_fixed = np.tile(b, self.R)
+        self.invp_src_fixed = np.tile(self.invp[self.src], self.R)
+        self.c_fixed = self.b_fixed * self.invp_src_fixed
+        self.s1_fixed = np.bincount(self.dst_fixed, weights=self.b_fixed, minlength=self.N)
+        self.s2_fixed = np.bincount(self.dst_fixed, weights=self.c_fixed ** 2,
+                                    minlength=self.N)
+
+    def draw(self, rng: np.random.Generator) -> _Draws:
+        """One tick's draws, always in the same order (so the same seed, the same run)."""
+        R, K, N = self.R, self.K, self.N
+        open_fixed = None
+        if not self.all_open:
+            open_fixed = _categorical(rng, self.open_cum, R * self.Ef) == 0
+        pair_a = pair_b = None
+        if K:
+            n = self.n
+            a = rng.integers(0, n, (R, K))
+            # b uniform among the other n - 1 agents: (a, b) uniform over unordered pairs
+            b = a + rng.integers(1, n, (R, K))
+            b -= n * (b >= n)
+            a += self.offs
+            b += self.offs
+            pair_a, pair_b = a.ravel(), b.ravel()
+        delay_f = delay_x = None
+        if self.D > 1:
+            delay_f = _categorical(rng, self.delay_cum_fixed, R * self.Ef)
+            if K:
+                delay_x = _categorical(rng, self.delay_cum_extra, 2 * R * K)
+        noise_own = noise_f = noise_x = 0.0
+        noise_agent = None
+        if self.noisy and self.aggregate:
+            noise_agent = rng.standard_normal(N)
+        elif self.noisy:
+            noise_own = protocol.noise(rng, self.noise_kind, self.sigma_own, N)
+            noise_f = protocol.noise(rng, self.noise_kind, self.sigma_nb, R * self.Ef)
+            if K:
+                noise_x = protocol.noise(rng, self.noise_kind, self.sigma_nb, 2 * R * K)
+        return _Draws(open_fixed, pair_a, pair_b, delay_f, delay_x, noise_own, noise_f,
+                      noise_x, noise_agent)
+
+    def _fixed(self, delay, open_mask, noise) -> _Group:
+        return _Group(self.src_fixed, self.dst_fixed, self.b_fixed, self.invp_src_fixed,
+                      delay, noise, open_mask)
+
+    def groups(self, draws: _Draws) -> list[_Group]:
+        """This tick's link groups: the fixed links, then the extra links b -> a, a -> b."""
+        out = [self._fixed(draws.delay_fixed, draws.open_fixed, draws.noise_fixed)]
+        if draws.pair_a is not None:
+            a, b = draws.pair_a, draws.pair_b
+            m = len(a)
+            pa, pb = self.p_flat[a], self.p_flat[b]
+            ia, ib = self.invp_flat[a], self.invp_flat[b]
+            dx, nx = draws.delay_extra, draws.noise_extra
+            d1 = d2 = None
+            if dx is not None:
+                d1, d2 = dx[:m], dx[m:]
+            n1 = n2 = nx
+            if np.ndim(nx):
+                n1, n2 = nx[:m], nx[m:]
+            out.append(_Group(b, a, protocol.edge_weights(self.rule, pb, pa), ib, d1, n1,
+                              None))
+            out.append(_Group(a, b, protocol.edge_weights(self.rule, pa, pb), ia, d2, n2,
+                              None))
+        return out
+
+    def measured(self, g: _Group, hist: np.ndarray, x_own: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(y_nb, y_own at the target) per link: q_j(t - d) and q_i(t) measured, in loads.
+
+        ``hist[k]`` holds q(t - k) (flat over replicas); noise is on the queues.
+        """
+        if g.delay is None:
+            q = hist[0][g.src]
+        else:
+            index = np.multiply(g.delay, self.N, dtype=np.int64)
+            index += g.src
+            q = hist.reshape(-1)[index]
+        if np.ndim(g.noise) or g.noise != 0.0:
+            q += g.noise
+        q *= g.invp_src
+        return q, x_own[g.dst]
+
+    def control(self, groups: list[_Group], draws: _Draws, hist: np.ndarray,
+                x: np.ndarray, alpha: float) -> np.ndarray:
+        """u for every agent of every replica (load units), flat (N,): eq. Nat_7."""
+        if self.fast:
+            return self._control_fast(groups, draws, hist, x, alpha)
+        N = self.N
+        own = draws.noise_own
+        x_own = x if np.ndim(own) == 0 and own == 0.0 else (hist[0] + own) * self.invp_flat
+        u = np.zeros(N)
+        for g in groups:
+            y_nb, y_own = self.measured(g, hist, x_own)
+            u += protocol.local_voting_all(alpha, g.b, y_nb, y_own, g.dst, N, g.open)
+        return u
+
+    def _control_fast(self, groups: list[_Group], draws: _Draws, hist: np.ndarray,
+                      x: np.ndarray, alpha: float) -> np.ndarray:
+        """``control`` with the sum distributed: u_i = alpha (T_i - S1_i y_own_i) + noise.
+
+        T_i = sum_e b_e y_nb_e and S1_i = sum_e b_e over i's open in-links; the same
+        arithmetic as ``protocol.local_voting_all`` regrouped (equal up to rounding; tested),
+        with fewer passes over the links. The noise part, sum_e b_e w_e / p_j - S1_i w_ii /
+        p_i, is one centred normal per agent of variance sigma_nb^2 S2_i + sigma_own^2
+        S1_i^2 / p_i^2 with S2_i = sum_e (b_e / p_j)^2: exact in law.
+        """
+        N = self.N
+        flat = hist.reshape(-1)
+        noisy = draws.noise_agent is not None
+        total = np.zeros(N)
+        s1 = s2 = None
+        for k, g in enumerate(groups):
+            if g.delay is None:
+                q = hist[0][g.src]
+            else:
+                index = np.multiply(g.delay, N, dtype=np.int64)
+                index += g.src
+                q = flat[index]
+            if k == 0:
+                c, b = self.c_fixed, self.b_fixed
+            else:
+                c, b = g.b * g.invp_src, g.b
+            if g.open is not None:
+                c = c * g.open
+                b = b * g.open
+            q *= c
+            total += np.bincount(g.dst, weights=q, minlength=N)
+            if k == 0 and g.open is None:
+                a1 = self.s1_fixed
+                a2 = self.s2_fixed if noisy else None
+            else:
+                a1 = np.bincount(g.dst, weights=b, minlength=N)
+                a2 = np.bincount(g.dst, weights=c * c, minlength=N) if noisy else None
+            s1 = a1.copy() if s1 is None else s1 + a1
+            if noisy:
+                s2 = a2.copy() if s2 is None else s2 + a2
+        total -= s1 * x
+        if noisy:
+            s1 *= self.invp_flat
+            s1 *= s1
+            s1 *= self.sigma_own ** 2
+            s2 *= self.sigma_nb ** 2
+            s2 += s1
+            np.sqrt(s2, out=s2)
+            s2 *= draws.noise_agent
+            total += s2
+        total *= alpha
+        return total
+
+
+# -- results ------------------------------------------------------------------------------
+
+@dataclass
+class SimResult:
+    """A simulation's records, metrics and summary; ``save`` writes npz + summary.json."""
+
+    scenario: Scenario
+    mode: str
+    redistribution: bool
+    replicas: int
+    ticks: int
+    record_ticks: np.ndarray  # (K,) ticks recorded
+    loads: np.ndarray  # (K, R, n) float32, x = q / p
+    queues: np.ndarray  # (K, R, n) float32
+    metrics: dict[str, np.ndarray]  # per tick: (T+1, R) arrays (theory_mse: (T+1,))
+    makespan: np.ndarray  # (R,) first tick all queues are empty after all arrivals; -1: never
+    jobs: int  # jobs that arrived within the run (jobs mode: initial-queue jobs included)
+    wall_s: float
+    sojourn: dict[str, float] | None = None
+    theory: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+    engines: list[Any] = field(default_factory=list, repr=False)  # jobs mode: JobQueues
+
+    @property
+    def seed(self) -> int:
+        return self.scenario.seed
+
+    def summary(self) -> dict[str, Any]:
+        """The run in numbers (replica means where there are replicas)."""
+        m = self.metrics
+        fin = {k: float(np.mean(v[-1])) for k, v in m.items() if v.ndim == 2}
+        done = self.makespan[self.makespan >= 0]
+        makespan: float | int | None
+        if len(done) < len(self.makespan):
+            makespan = None
+        elif self.replicas == 1:
+            makespan = int(self.makespan[0])
+        else:
+            makespan = float(done.mean())
+        out = {
+            'scenario': self.scenario.name, 'mode': self.mode,
+            'redistribution': self.redistribution, 'seed': self.seed,
+            'agents': self.scenario.n, 'ticks': self.ticks, 'replicas': self.replicas,
+            'jobs': self.jobs, 'makespan': makespan,
+            'makespan_finished_replicas': int(len(done)),
+            'wall_s': round(self.wall_s, 4),
+            'agent_ticks_per_s': (self.scenario.n * self.ticks * self.replicas
+                                  / self.wall_s if self.wall_s > 0 else None),
+            'final_err': fin['err'], 'final_max_dev': fin['max_dev'],
+            'peak_max_dev': float(np.max(np.mean(m['max_dev'], axis=1))),
+            'mean_max_dev': float(np.mean(m['max_dev'])),
+            'final_xbar': fin['xbar'],
+            'initial_work': float(np.mean(m['total_work'][0])),
+            'arrived_work': fin['arrived'], 'served_work': fin['served'],
+            'final_queued_work': fin['queued_work'],
+            'work_created': fin['created'], 'work_clipped': fin['clipped'],
+        }
+        if 'jobs_in_queue' in m:
+            out['final_jobs_in_queue'] = fin['jobs_in_queue']
+        if self.sojourn is not None:
+            out['sojourn'] = self.sojourn
+        if self.theory is not None:
+            out['theory'] = {k: v for k, v in self.theory.items() if np.ndim(v) == 0}
+        out.update(self.extra)
+        return out
+
+    def save(self, out_dir: str | Path) -> Path:
+        """Write ``sim.npz`` (record_ticks, loads, queues, metric_*) and ``summary.json``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {'record_ticks': self.record_ticks, 'loads': self.loads,
+                  'queues': self.queues, 'makespan': self.makespan}
+        arrays.update({f'metric_{k}': v for k, v in self.metrics.items()})
+        if self.theory is not None and 'mse' in self.theory:
+            arrays['theory_mse'] = self.theory['mse']
+            arrays['theory_trajectory'] = self.theory['trajectory']
+        np.savez_compressed(out / 'sim.npz', **arrays)
+        (out / 'summary.json').write_text(json.dumps(self.summary(), indent=2) + '\n')
+        return out
+
+
+# -- progress on stderr -------------------------------------------------------------------
+
+class _Progress:
+    """A minimal progress bar on stderr (no dependency)."""
+
+    def __init__(self, total: int, *, enabled: bool, label: str = 'sim') -> None:
+        self.total, self.enabled, self.label = total, enabled, label
+        self.start = time.perf_counter()
+        self.last = -1.0
+
+    def update(self, done: int) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self.last < 0.2 and done < self.total:
+            return
+        self.last = now
+        frac = done / max(self.total, 1)
+        bar = '#' * int(30 * frac)
+        eta = (now - self.start) * (1 - frac) / frac if frac > 0 else 0.0
+        sys.stderr.write(f'\r{self.label} [{bar:<30}] {done}/{self.total} '
+                         f'{now - self.start:6.1f}s eta {eta:5.1f}s')
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.update(self.total)
+            sys.stderr.write('\n')
+            sys.stderr.flush()
+
+
+# -- the simulator ------------------------------------------------------------------------
+
+def simulate(scenario: Scenario, *, mode: str | None = None, replicas: int = 1,
+             ticks: int | None = None, redistribution: bool = True, record_every: int = 1,
+             progress: bool = False, noise_sampling: str = 'auto',
+             theory: bool = True, workers: int = 1,
+             record_dtype: type = np.float32) -> SimResult:
+    """Run the stochastic discrete system for ``ticks`` ticks and ``replicas`` replicas.
+
+    ``mode``: ``'paper'`` (fluid, eq. Nat_12) or ``'jobs'`` (whole jobs, exact
+    conservation); default the scenario's ``protocol.mode``. ``redistribution=False`` is the
+    paper's baseline (no transfers). ``noise_sampling``: ``'link'`` draws one noise per
+    measurement; ``'agent'`` (fluid mode, normal noise) draws the noise part of each u_i as
+    one normal of the right variance, exact in law and much faster; ``'auto'`` picks
+    ``'agent'`` when it applies. ``theory``: compare with ``theory.averaged_trajectory``
+    when that module exists (paper mode with redistribution). ``workers``: processes for
+    the fluid mode's replica blocks (blocks of 16 replicas, each with its own random
+    stream, so the result does not depend on ``workers``). ``record_dtype``: of the recorded
+    loads and queues (float32 halves the memory; metrics are always float64).
+    """
+    mode = scenario.protocol.mode if mode is None else mode
+    if mode not in MODES:
+        raise ScenarioError(f'mode: {mode!r} is not allowed; expected one of '
+                            f'{", ".join(MODES)}')
+    if mode != scenario.protocol.mode:  # so the theory models the mode that runs
+        scenario = scenario.with_changes(protocol=replace(scenario.protocol, mode=mode))
+    ticks = scenario.ticks if ticks is None else int(ticks)
+    if ticks < 1:
+        raise ScenarioError(f'ticks: {ticks!r} is not allowed; expected an integer >= 1')
+    if replicas < 1:
+        raise ScenarioError(f'replicas: {replicas!r} is not allowed; expected an integer '
+                            '>= 1')
+    if record_every < 1:
+        raise ScenarioError(f'record_every: {record_every!r} is not allowed; expected an '
+                            'integer >= 1')
+    if mode == 'jobs':
+        if noise_sampling == 'agent':
+            raise ValueError("noise_sampling='agent' applies to the fluid mode only (jobs "
+                             'mode needs one measurement per link)')
+        return _simulate_jobs(scenario, replicas=replicas, ticks=ticks,
+                              redistribution=redistribution, record_every=record_every,
+                              progress=progress, theory=theory, record_dtype=record_dtype)
+    return _simulate_fluid(scenario, replicas=replicas, ticks=ticks,
+                           redistribution=redistribution, record_every=record_every,
+                           progress=progress, noise_sampling=noise_sampling,
+                           theory=theory, workers=max(1, int(workers)),
+                           record_dtype=record_dtype)
+
+
+def _record_ticks(ticks: int, every: int) -> np.ndarray:
+    rec = np.arange(0, ticks + 1, every)
+    return rec if rec[-1] == ticks else np.append(rec, ticks)
+
+
+class _Metrics:
+    """Per-tick metrics for R replicas (arrays (T+1, R))."""
+
+    NAMES = ('err', 'max_dev', 'xbar', 'queued_work', 'arrived', 'served', 'created',
+             'clipped', 'total_work')
+
+    def __init__(self, ticks: int, R: int, *, extra: tuple[str, ...] = ()) -> None:
+        self.a = {k: np.zeros((ticks + 1, R)) for k in self.NAMES + extra}
+
+    def record(self, t: int, q: np.ndarray, psum: float, x: np.ndarray,
+               arrived: np.ndarray, served: np.ndarray, created: np.ndarray,
+               clipped: np.ndarray) -> None:
+        """Metrics of tick t from q and x (R, n); xbar = sum q / sum p per replica."""
+        a = self.a
+        n = x.shape[1]
+        qs = q.sum(axis=1)
+        xbar = qs / psum
+        # mean (x - c)^2 = mean x^2 - 2 c mean x + c^2 (one pass fewer; x ~ c is harmless
+        # in float64 at these magnitudes); max |x - c| from the row max and min
+        sq = np.einsum('ij,ij->i', x, x) / n
+        mean = x.sum(axis=1) / n
+        a['err'][t] = np.sqrt(np.maximum(sq - 2.0 * xbar * mean + xbar * xbar, 0.0))
+        a['max_dev'][t] = np.maximum(x.max(axis=1) - xbar, xbar - x.min(axis=1))
+        a['xbar'][t] = xbar
+        a['queued_work'][t] = qs
+        a['arrived'][t] = arrived
+        a['served'][t] = served
+        a['created'][t] = created
+        a['clipped'][t] = clipped
+        a['total_work'][t] = qs + served - arrived
+
+
+def _theory_reference(scenario: Scenario, ticks: int) -> np.ndarray | None:
+    """The averaged model's loads (ticks+1, n), or None when theory.py is not there."""
+    try:
+        from lb_consensus.theory import averaged_trajectory
+    except ImportError:
+        return None
+    return np.asarray(averaged_trajectory(scenario, ticks, kind='discrete'), dtype=float)
+
+
+BLOCK = 16  # fluid replicas per block: each block has its own random stream
+
+
+def _blocks(replicas: int) -> list[int]:
+    """Replicas per block: blocks of BLOCK, the last one smaller."""
+    full, rest = divmod(replicas, BLOCK)
+    return [BLOCK] * full + ([rest] if rest else [])
+
+
+def _block_rng(scenario: Scenario, block: int) -> np.random.Generator:
+    """The protocol's generator of replica block ``block`` (children of stream 0)."""
+    return scenario.rng(PROTOCOL_STREAM).spawn(block + 1)[block]
+
+
+_JOBS_CACHE: dict[tuple[str, int, int, str], Jobs] = {}
+
+
+def _shared_jobs(scenario: Scenario) -> Jobs:
+    """generate_jobs, computed once per run and inherited by forked block workers."""
+    key = (scenario.name, scenario.seed, scenario.n, repr(scenario.arrivals))
+    jobs = _JOBS_CACHE.get(key)
+    if jobs is None:
+        jobs = generate_jobs(scenario)
+        _JOBS_CACHE.clear()
+        _JOBS_CACHE[key] = jobs
+    return jobs
+
+
+def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
+                    record_every: int, progress: bool, noise_sampling: str,
+                    theory: bool, workers: int, record_dtype: type) -> SimResult:
+    start = time.perf_counter()
+    _JOBS_CACHE.clear()
+    _shared_jobs(scenario)
+    ref = _theory_reference(scenario, ticks) if theory and redistribution else None
+    sizes = _blocks(replicas)
+    tasks = [dict(scenario=scenario, block=b, replicas=r, ticks=ticks,
+                  redistribution=redistribution, record_every=record_every,
+                  noise_sampling=noise_sampling, ref=ref, record_dtype=record_dtype)
+             for b, r in enumerate(sizes)]
+    bar = _Progress(ticks * len(tasks), enabled=progress, label=f'{scenario.name} paper')
+    if workers > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        method = 'fork' if 'fork' in mp.get_all_start_methods() else 'spawn'
+        with mp.get_context(method).Pool(min(workers, len(tasks))) as pool:
+            parts = []
+            for part in pool.imap(_fluid_block_task, tasks):
+                parts.append(part)
+                bar.update(ticks * len(parts))
+    else:
+        parts = []
+        for b, task in enumerate(tasks):
+            parts.append(_fluid_block(**task, tick_done=lambda t, b=b: bar.update(
+                b * ticks + t)))
+    bar.close()
+    _JOBS_CACHE.clear()
+    wall = time.perf_counter() - start
+    metrics = {k: np.concatenate([p['metrics'][k] for p in parts], axis=1)
+               for k in parts[0]['metrics']}
+    theory_out = None
+    if ref is not None:
+        mse = sum(p['mse_sum'] for p in parts) / replicas
+        theory_out = {'mse': mse, 'trajectory': ref, 'mse_max': float(mse.max()),
+                      'mse_final': float(mse[-1]),
+                      'mse_max_per_agent': float(mse.max() / scenario.n)}
+    return SimResult(
+        scenario=scenario, mode='paper', redistribution=redistribution, replicas=replicas,
+        ticks=ticks, record_ticks=parts[0]['record_ticks'],
+        loads=np.concatenate([p['loads'] for p in parts], axis=1),
+        queues=np.concatenate([p['queues'] for p in parts], axis=1),
+        metrics=metrics, makespan=np.concatenate([p['makespan'] for p in parts]),
+        jobs=parts[0]['jobs'], wall_s=wall, theory=theory_out,
+        extra={'noise_sampling': parts[0]['noise_sampling'], 'workers': workers,
+               'replica_blocks': len(parts)})
+
+
+def _fluid_block_task(task: dict[str, Any]) -> dict[str, Any]:
+    return _fluid_block(**task)
+
+
+def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
+                 redistribution: bool, record_every: int, noise_sampling: str,
+                 ref: np.ndarray | None, record_dtype: type = np.float32,
+                 tick_done=None) -> dict[str, Any]:
+    """One block of R fluid replicas for all ticks (flat state, index r * n + i)."""
+    n, R = scenario.n, replicas
+    net = _Network(scenario, R, noise_sampling=noise_sampling)
+    rng = _block_rng(scenario, block)
+    jobs = _shared_jobs(scenario)
+    bounds, z0 = jobs.work_by_tick(ticks, n)
+    profile = scenario.agents.productivity_start is not None
+    step = scenario.protocol.step
+    last_arrival = int(jobs.ticks[-1]) if jobs.count else 0
+
+    q = np.tile(np.asarray(scenario.agents.initial_queue, dtype=float) + z0, R)
+    hist = np.repeat(q[None, :], net.D, axis=0)  # hist[k] = q(t - k)
+    arrived = np.full(R, float(z0.sum()))
+    served_cum = np.zeros(R)
+    created = np.zeros(R)
+    clipped = np.zeros(R)
+    rec = _record_ticks(ticks, record_every)
+    loads = np.zeros((len(rec), R, n), dtype=record_dtype)
+    queues = np.zeros((len(rec), R, n), dtype=record_dtype)
+    metrics = _Metrics(ticks, R)
+    makespan = np.full(R, -1, dtype=np.int64)
+    mse_sum = np.zeros(ticks + 1) if ref is not None else None
+
+    def observe(t: int, x: np.ndarray, k: int) -> int:
+        x2, q2 = x.reshape(R, n), q.reshape(R, n)
+        metrics.record(t, q2, float(net.p.sum()), x2, arrived, served_cum, created, clipped)
+        if k < len(rec) and rec[k] == t:
+            loads[k] = x2
+            queues[k] = q2
+            k += 1
+        if mse_sum is not None:
+            d = x2 - ref[t][None, :]
+            mse_sum[t] = float(np.einsum('ij,ij->', d, d))
+        if t >= last_arrival and np.any(makespan < 0):
+            empty = (makespan < 0) & ~np.any(q2 > 0, axis=1)
+            makespan[empty] = t
+        return k
+
+    x = q * net.invp_flat
+    k = observe(0, x, 0)
+    for t in range(ticks):
+        if profile:
+            net.set_productivity(scenario.agents.productivity_at(t))
+            x = q * net.invp_flat
+        if redistribution:
+            draws = net.draw(rng)
+            u = net.control(net.groups(draws), draws, hist, x, float(step.at(t)))
+            du = net.p_flat * u
+            created += du.reshape(R, n).sum(axis=1)
+            q = q + du
+            if q.min() < 0:
+                neg = np.minimum(q, 0.0)
+                clipped -= neg.reshape(R, n).sum(axis=1)
+                q -= neg
+        q, served = protocol.serve_fluid(q, net.p_flat)
+        served_cum += served.reshape(R, n).sum(axis=1)
+        lo, hi = bounds[t + 1], bounds[t + 2]
+        if hi > lo:
+            z = np.bincount(jobs.agents[lo:hi], weights=jobs.complexities[lo:hi],
+                            minlength=n)
+            q += np.tile(z, R)
+            arrived += z.sum()
+        if net.D > 1:
+            hist[1:] = hist[:-1]
+        hist[0] = q
+        if profile:
+            net.set_productivity(scenario.agents.productivity_at(t + 1))
+        x = q * net.invp_flat
+        k = observe(t + 1, x, k)
+        if tick_done is not None:
+            tick_done(t + 1)
+    return {'metrics': metrics.a, 'loads': loads, 'queues': queues, 'makespan': makespan,
+            'mse_sum': mse_sum, 'record_ticks': rec, 'jobs': int(bounds[ticks + 1]),
+            'noise_sampling': 'agent' if net.aggregate else 'link'}
+
+
+# -- jobs mode ----------------------------------------------------------------------------
+
+def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
+                   record_every: int, progress: bool, theory: bool,
+                   record_dtype: type = np.float32) -> SimResult:
+    """Whole jobs in FIFO queues (``jobs.JobQueues``), replicas one after another.
+
+    Replica r draws its links, delays and noise from its own stream (``_block_rng(r)``);
+    every replica gets the same jobs. Per tick: the flows of the open links
+    (``protocol.link_flows``, oriented so work goes from the more to the less loaded end)
+    move whole jobs from the tails of the giving queues in one ``transfer`` call, then every
+    agent serves p_i (jobs finished in tick t complete at tick t + 1, the first tick they
+    are gone), then the arrivals of tick t + 1 join.
+    """
+    from lb_consensus.jobs import JobQueues
+
+    start = time.perf_counter()
+    n, R = scenario.n, replicas
+    jobs = generate_jobs(scenario)
+    init = initial_jobs(scenario)
+    bounds, _ = jobs.work_by_tick(ticks, n)
+    last_arrival = int(jobs.ticks[-1]) if jobs.count else 0
+    total_jobs = init.count + jobs.count
+    rec = _record_ticks(ticks, record_every)
+    loads = np.zeros((len(rec), R, n), dtype=record_dtype)
+    queues = np.zeros((len(rec), R, n), dtype=record_dtype)
+    metrics = _Metrics(ticks, R, extra=('jobs_in_queue', 'jobs_arrived', 'jobs_completed',
+                                        'jobs_moved', 'work_moved'))
+    makespan = np.full(R, -1, dtype=np.int64)
+    ref = _theory_reference(scenario, ticks) if theory and redistribution else None
+    mse_sum = np.zeros(ticks + 1) if ref is not None else None
+    step = scenario.protocol.step
+    profile = scenario.agents.productivity_start is not None
+    bar = _Progress(ticks * R, enabled=progress, label=f'{scenario.name} jobs')
+    engines = []
+    sojourn_all = []
+    for r in range(R):
+        net = _Network(scenario, 1, noise_sampling='link')
+        rng = _block_rng(scenario, r)
+        eng = JobQueues(n, capacity=max(total_jobs, 16))
+        if init.count:
+            eng.add(init.agents, init.ids, init.complexities, 0)
+        hi0 = bounds[1]
+        if hi0:
+            eng.add(jobs.agents[:hi0], init.count + np.arange(hi0), jobs.complexities[:hi0],
+                    jobs.ticks[:hi0])
+        arrived = float(jobs.complexities[:hi0].sum())
+        moved_jobs = 0
+        moved_work = 0.0
+        q = eng.queued_work()
+        hist = np.repeat(q[None, :], net.D, axis=0)
+        k = 0
+        a = metrics.a
+        for t in range(ticks + 1):
+            # observe q(t)
+            x = q * net.invp_flat
+            led = eng.ledger()
+            metrics.record(t, q[None, :], float(net.p.sum()), x[None, :], np.array([arrived]),
+                           np.array([led.served_work]), np.zeros(1), np.zeros(1))
+            a['jobs_in_queue'][t, r] = led.queued_count
+            a['jobs_arrived'][t, r] = led.arrived_count
+            a['jobs_completed'][t, r] = led.completed_count
+            a['jobs_moved'][t, r] = moved_jobs
+            a['work_moved'][t, r] = moved_work
+            if k < len(rec) and rec[k] == t:
+                loads[k, r] = x
+                queues[k, r] = q
+                k += 1
+            if mse_sum is not None:
+                d = x - ref[t]
+                mse_sum[t] += float(d @ d)
+            if t == ticks:
+                break
+            if profile:
+                net.set_productivity(scenario.agents.productivity_at(t))
+                x = q * net.invp_flat
+            if redistribution:
+                draws = net.draw(rng)
+                alpha = float(step.at(t))
+                own = draws.noise_own
+                x_own = x if np.ndim(own) == 0 else (hist[0] + own) * net.invp_flat
+                src, dst, amt = [], [], []
+                for g in net.groups(draws):
+                    y_nb, y_own = net.measured(g, hist, x_own)
+                    f = protocol.link_flows(alpha, net.p_flat[g.dst], g.b, y_nb, y_own,
+                                            g.open)
+                    give = f > 0  # source j -> target i; negative: i -> j
+                    src.append(np.where(give, g.src, g.dst))
+                    dst.append(np.where(give, g.dst, g.src))
+                    amt.append(np.abs(f))
+                src_a, dst_a, amt_a = (np.concatenate(v) for v in (src, dst, amt))
+                keep = amt_a > 0
+                if keep.any():
+                    mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t)
+                    moved_jobs += mv.total_count
+                    moved_work += mv.total_work
+            eng.serve(net.p, t + 1)
+            lo, hi = bounds[t + 1], bounds[t + 2]
+            if hi > lo:
+                eng.add(jobs.agents[lo:hi], init.count + np.arange(lo, hi),
+                        jobs.complexities[lo:hi], jobs.ticks[lo:hi])
+                arrived += float(jobs.complexities[lo:hi].sum())
+            q = eng.queued_work()
+            if net.D > 1:
+                hist[1:] = hist[:-1]
+            hist[0] = q
+            if profile:
+                net.set_productivity(scenario.agents.productivity_at(t + 1))
+            bar.update(r * ticks + t + 1)
+        if eng.all_done and eng.makespan() >= last_arrival:
+            makespan[r] = max(eng.makespan(), 0)
+        elif total_jobs == 0:
+            makespan[r] = 0
+        sojourn_all.append(eng.jobs().sojourn_times())
+        engines.append(eng)
+    bar.close()
+    wall = time.perf_counter() - start
+    so = np.concatenate(sojourn_all) if sojourn_all else np.zeros(0)
+    sojourn = None
+    if so.size:
+        sojourn = {'completed': int(so.size), 'mean': float(so.mean()),
+                   'median': float(np.median(so)), 'p95': float(np.percentile(so, 95)),
+                   'max': float(so.max())}
+    theory_out = None
+    if ref is not None:
+        mse = mse_sum / R
+        theory_out = {'mse': mse, 'trajectory': ref, 'mse_max': float(mse.max()),
+                      'mse_final': float(mse[-1]), 'mse_max_per_agent': float(mse.max() / n)}
+    return SimResult(scenario=scenario, mode='jobs', redistribution=redistribution,
+                     replicas=R, ticks=ticks, record_ticks=rec, loads=loads, queues=queues,
+                     metrics=metrics.a, makespan=makespan,
+                     jobs=init.count + int(bounds[ticks + 1]), wall_s=wall,
+                     sojourn=sojourn, theory=theory_out, engines=engines,
+                     extra={'noise_sampling': 'link', 'arriving_jobs': int(bounds[ticks + 1]),
+                            'initial_jobs': init.count})
+
+
+# -- the reference: one Python loop per agent ---------------------------------------------
+
+def reference_fluid(scenario: Scenario, *, ticks: int | None = None, replicas: int = 1,
+                    redistribution: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The fluid model with one Python loop per agent (``protocol.local_voting``).
+
+    Consumes the same random draws as ``simulate(..., noise_sampling='link')`` and returns
+    (loads, queues), each (ticks+1, R, n) float64, equal to the vectorised run's. For tests
+    and the benchmark; slow by design. (Constant productivities only.)
+    """
+    if scenario.agents.productivity_start is not None:
+        raise ValueError('reference_fluid: constant productivities only')
+    ticks = scenario.ticks if ticks is None else int(ticks)
+    n, R = scenario.n, replicas
+    N = n * R
+    if replicas > BLOCK:
+        raise ValueError(f'reference_fluid: at most {BLOCK} replicas (one block)')
+    net = _Network(scenario, R, noise_sampling='link')
+    rng = _block_rng(scenario, 0)
+    jobs = generate_jobs(scenario)
+    bounds, z0 = jobs.work_by_tick(ticks, n)
+    step = scenario.protocol.step
+    p = net.p_flat.tolist()
+    invp = net.invp_flat.tolist()
+    q = np.tile(np.asarray(scenario.agents.initial_queue, float) + z0, R).tolist()
+    hist = [list(q) for _ in range(net.D)]  # hist[k]: q(t - k)
+    out_q = np.zeros((ticks + 1, R, n))
+    out_q[0] = np.reshape(q, (R, n))
+    for t in range(ticks):
+        if redistribution:
+            draws = net.draw(rng)
+            alpha = float(step.at(t))
+            own = draws.noise_own
+            own = [0.0] * N if np.ndim(own) == 0 else own.tolist()
+            # each group's in-links per agent, as Python lists
+            groups = []
+            for g in net.groups(draws):
+                m = len(g.src)
+                into: list[list[int]] = [[] for _ in range(N)]
+                for e, d in enumerate(g.dst.tolist()):
+                    into[d].append(e)
+                groups.append((
+                    into, g.src.tolist(), g.b.tolist(),
+                    [0] * m if g.delay is None else g.delay.tolist(),
+                    [0.0] * m if np.ndim(g.noise) == 0 else g.noise.tolist(),
+                    None if g.open is None else g.open.tolist()))
+            new_q = list(q)
+            for i in range(N):
+                y_own = (hist[0][i] + own[i]) * invp[i]
+                u = 0.0
+                for into, src, b, delay, noise, is_open in groups:
+                    links = into[i]
+                    y_nb = [(hist[delay[e]][src[e]] + noise[e]) * invp[src[e]] for e in links]
+                    mask = None if is_open is None else [is_open[e] for e in links]
+                    u = u + protocol.local_voting(alpha, [b[e] for e in links], y_nb, y_own,
+                                                  mask)
+                new_q[i] = max(q[i] + p[i] * u, 0.0)
+            q = new_q
+        q = [qi - min(qi, pi) for qi, pi in zip(q, p)]
+        lo, hi = bounds[t + 1], bounds[t + 2]
+        if hi > lo:
+            z = np.bincount(jobs.agents[lo:hi], weights=jobs.complexities[lo:hi],
+                            minlength=n).tolist()
+            q = [qi + z[i % n] for i, qi in enumerate(q)]
+        hist = [list(q)] + hist[:-1]
+        out_q[t + 1] = np.reshape(q, (R, n))
+    return out_q * net.invp_flat.reshape(R, n), out_q
