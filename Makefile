@@ -65,10 +65,10 @@ colcon-check: setup
 	scripts/colcon_check.sh $(VENV)
 
 bench-sim: setup
-	$(PY) bench/bench_sim.py --out runs/bench/sim.json
+	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_sim.py --out runs/bench/sim.json
 
 paper: setup
-	$(PY) scripts/paper_figures.py --out runs/paper
+	OPENBLAS_NUM_THREADS=1 $(PY) -m lb_consensus.paper --out runs/paper
 
 # Rebuild requirements.lock from requirements.in in a scratch venv (needs the registry).
 lock:

@@ -833,7 +833,8 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
     Replica r draws its links, delays and noise from its own stream (``_block_rng(r)``);
     every replica gets the same jobs. Per tick: the flows of the open links
     (``protocol.link_flows``, oriented so work goes from the more to the less loaded end)
-    move whole jobs from the tails of the giving queues in one ``transfer`` call, then every
+    move whole jobs from the tails of the giving queues in one ``transfer`` call (the last
+    job rounded up at random, so moved work equals the flow on average), then every
     agent serves p_i (jobs finished in tick t complete at tick t + 1, the first tick they
     are gone), then the arrivals of tick t + 1 join.
     """
@@ -916,7 +917,10 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
                 src_a, dst_a, amt_a = (np.concatenate(v) for v in (src, dst, amt))
                 keep = amt_a > 0
                 if keep.any():
-                    mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t)
+                    # unbiased stochastic rounding of the last job: the moved work
+                    # follows the fluid flow on average (the averaged model's premise)
+                    mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t,
+                                      round_up=rng.random(int(keep.sum())))
                     moved_jobs += mv.total_count
                     moved_work += mv.total_work
             eng.serve(net.p, t + 1)
