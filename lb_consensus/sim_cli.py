@@ -39,24 +39,22 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(message)
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'{text!r} is not allowed; expected an integer >= 1')
-    return value
+def _int_at_least(low: int):
+    """An argparse type: an integer >= ``low``, refused with the value and the bound."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+        if value < low:
+            raise argparse.ArgumentTypeError(
+                f'{text!r} is not allowed; expected an integer >= {low}')
+        return value
+    return parse
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f'{text!r} is not allowed; expected an integer >= 0')
-    return value
+_positive = _int_at_least(1)
+_seed = _int_at_least(0)
 
 
 def _parser() -> _Parser:
