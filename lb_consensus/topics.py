@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 __all__ = [
-    'ARRIVALS_TOPIC', 'ARRIVAL_ACK_TOPIC', 'TOPOLOGY_TOPIC',
-    'load_topic', 'transfer_topic', 'transfer_ack_topic', 'completed_topic', 'delay_topic',
+    'ARRIVAL_ACK_TOPIC', 'CONTROL_TOPIC', 'TOPOLOGY_TOPIC', 'PREFIX',
+    'load_topic', 'transfer_topic', 'transfer_ack_topic', 'request_topic', 'arrivals_topic',
+    'completed_topic', 'delay_topic',
 ]
 
+PREFIX = 'lb/'  # every topic of an lb_consensus system starts with it (the recorder's filter)
 TOPOLOGY_TOPIC = 'lb/topology'
-ARRIVALS_TOPIC = 'lb/arrivals'
+CONTROL_TOPIC = 'lb/control'
 ARRIVAL_ACK_TOPIC = 'lb/arrival_ack'
 
 
@@ -25,6 +27,16 @@ def transfer_topic(receiver: int) -> str:
 def transfer_ack_topic(sender: int) -> str:
     """Topic on which agent ``sender`` takes the TransferAck for its transfers."""
     return f'lb/agent_{sender}/transfer_ack'
+
+
+def request_topic(giver: int) -> str:
+    """Topic on which agent ``giver`` takes TransferRequest (pull) messages addressed to it."""
+    return f'lb/agent_{giver}/request'
+
+
+def arrivals_topic(agent_id: int) -> str:
+    """Topic on which agent ``agent_id`` takes its JobArrivals from the job source."""
+    return f'lb/agent_{agent_id}/arrivals'
 
 
 def completed_topic(agent_id: int) -> str:

@@ -16,6 +16,8 @@ set(msg_files
   "msg/ArrivalAck.msg"
   "msg/JobsCompleted.msg"
   "msg/LinkDelay.msg"
+  "msg/RunControl.msg"
+  "msg/TransferRequest.msg"
 )
 
 rosidl_generate_interfaces(${PROJECT_NAME}

@@ -6,4 +6,5 @@ uint32 sender
 uint32 receiver
 uint64 tick             # sender's tick when the transfer was decided
 uint32 attempt          # 0 for the first send, then 1, 2, ... for retries
+uint64 acked_below      # every transfer_id < this from this sender is acknowledged: forget them
 Job[] jobs

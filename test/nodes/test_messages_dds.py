@@ -21,7 +21,8 @@ from lb_consensus.nodes.qos import CONTROL_QOS  # noqa: E402
 pytestmark = pytest.mark.ros
 
 MESSAGE_TYPES = ['Job', 'LoadStamped', 'JobTransfer', 'TransferAck', 'TopologyUpdate',
-                 'JobArrivals', 'ArrivalAck', 'JobsCompleted', 'LinkDelay']
+                 'JobArrivals', 'ArrivalAck', 'JobsCompleted', 'LinkDelay', 'RunControl',
+                 'TransferRequest']
 
 
 def sample_value(type_name: str, k: int):
