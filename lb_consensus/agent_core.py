@@ -1,0 +1,514 @@
+"""One agent's protocol state and rules, without ROS: what the LoadAgent node runs.
+
+The node turns messages into calls on :class:`AgentCore` and publishes what it returns; all
+decisions are here, in plain Python and numpy, so they are tested without rclpy. A tick t
+has two phases (the node calls them at start + t * period and half a period later):
+
+1. ``publish_state(t)``: the state q_t the agent reports (LoadStamped), and the snapshot
+   it will use as its own measurement;
+2. ``compute(t)``: for each in-link j -> i open in tick t (TopologyUpdate), the newest
+   measurement of j no older than the injected delay d ~ p_k and than d_max ticks, with
+   noise; the local voting step (``protocol``) with weights b_ij; then
+
+   - mode ``paper`` (fluid, Nat_12): q_i += p_i u_i, then serve min(q_i, p_i);
+   - mode ``jobs``: link flows f = alpha p_i b (y_j - y_i): f < 0 pushes whole jobs to j
+     (a JobTransfer), f > 0 asks j for work (a TransferRequest, answered by j with a
+     JobTransfer); then serve p_i from the FIFO head.
+
+Exactly once. A transfer leaves the queue into ``pending`` (still this agent's) until the
+receiver acknowledges it; it is resent every ``retry_ticks`` until then. The receiver applies
+each (sender, transfer_id) once and acknowledges every copy; the sender's ``acked_below``
+lets it forget old ids. A refused transfer goes back to the sender's queue. Arrival batches
+(JobArrivals) are applied once per batch id and acknowledged. So every job is in exactly one
+queue, in one pending transfer, or completed.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from lb_consensus import protocol
+from lb_consensus.scenario import Scenario, ScenarioError
+
+__all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'OutTransfer',
+           'TickActions', 'MeasurementRefused']
+
+
+class JobRecord(NamedTuple):
+    """A job as it travels: id, complexity (work units), arrival stamp (ns), arrival tick."""
+
+    id: int
+    complexity: float
+    arrival_ns: int
+    arrival_tick: int
+
+
+class MeasurementRefused(ValueError):
+    """A LoadStamped that the agent does not use; the message says why (for the counters)."""
+
+
+class AgentQueue:
+    """One agent's FIFO queue, with the rules of ``jobs.JobQueues`` for a single agent.
+
+    The head job is in service (may be partly served, never moves); ``take`` moves whole
+    jobs from the tail while they fit in the amount, then the next one with probability
+    (amount left) / complexity when a uniform ``u`` is given (unbiased rounding).
+    """
+
+    def __init__(self) -> None:
+        self._jobs: deque[JobRecord] = deque()
+        self._moved_tick: dict[int, int] = {}
+        self.head_remaining = 0.0  # remaining work of the head job
+        self.work = 0.0
+
+    def __len__(self) -> int:
+        return len(self._jobs)
+
+    def ids(self) -> list[int]:
+        return [j.id for j in self._jobs]
+
+    def records(self) -> list[JobRecord]:
+        return list(self._jobs)
+
+    def add(self, jobs: list[JobRecord]) -> None:
+        for job in jobs:
+            if not self._jobs:
+                self.head_remaining = job.complexity
+            self._jobs.append(job)
+            self.work += job.complexity
+
+    def serve(self, capacity: float) -> tuple[list[int], float]:
+        """Serve ``capacity`` work units from the head; return (completed ids, work served)."""
+        done: list[int] = []
+        served = 0.0
+        while self._jobs and capacity > 0.0:
+            if self.head_remaining <= capacity:
+                capacity -= self.head_remaining
+                served += self.head_remaining
+                job = self._jobs.popleft()
+                self._moved_tick.pop(job.id, None)
+                done.append(job.id)
+                self.head_remaining = self._jobs[0].complexity if self._jobs else 0.0
+            else:
+                self.head_remaining -= capacity
+                served += capacity
+                capacity = 0.0
+        self.work = max(self.work - served, 0.0) if self._jobs else 0.0
+        return done, served
+
+    def take(self, amount: float, tick: int, u: float | None = None) -> list[JobRecord]:
+        """Remove whole jobs from the tail for a flow of ``amount`` work units (oldest first)."""
+        taken: list[JobRecord] = []
+        left = amount
+        while len(self._jobs) > 1:
+            job = self._jobs[-1]
+            if self._moved_tick.get(job.id) == tick:
+                break
+            if job.complexity <= left:
+                left -= job.complexity
+            elif u is not None and u < left / job.complexity:
+                left = 0.0
+                u = None  # at most one job rounded up per link
+            else:
+                break
+            self._jobs.pop()
+            self.work -= job.complexity
+            taken.append(job)
+            if left <= 0.0:
+                break
+        taken.reverse()
+        return taken
+
+    def put_back(self, jobs: list[JobRecord], tick: int) -> None:
+        """Append jobs (received, or returned from a refused transfer), marked as moved now."""
+        self.add(jobs)
+        for job in jobs:
+            self._moved_tick[job.id] = tick
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What one agent needs from the scenario (and its node parameters)."""
+
+    agent_id: int
+    n: int
+    productivity: float
+    in_links: tuple[int, ...]            # agents it hears (sources of links j -> i)
+    in_probability: tuple[float, ...]    # their appearance probabilities
+    in_delay: tuple[tuple[float, ...], ...]  # p_k per in-link
+    out_links: tuple[int, ...]           # agents that hear it (targets of links i -> k)
+    weights: str = 'paper'
+    mode: str = 'paper'
+    step_kind: str = 'constant'
+    alpha: float = 0.1
+    step_a: float = 1.0
+    step_b: float = 1.0
+    noise: str = 'none'
+    sigma_own: float = 0.0
+    sigma_neighbor: float = 0.0
+    max_delay: int = 0
+    retry_ticks: int = 3
+    seed: int = 0
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: str | None = None,
+                      retry_ticks: int = 3) -> AgentConfig:
+        """The agent's view of a scenario (links with a random extra part need the topology)."""
+        n = scenario.n
+        if not 0 <= agent_id < n:
+            raise ScenarioError(f'agent_id: {agent_id!r} is not allowed; expected an agent of '
+                                f'the scenario, 0..{n - 1}')
+        src, dst, prob = scenario.links.edge_arrays(n)
+        meas = scenario.measurement
+        overrides = {(s, d): ps for s, d, ps in meas.link_delay_probabilities}
+        ins = [(int(s), float(p)) for s, d, p in zip(src, dst, prob) if d == agent_id]
+        outs = sorted({int(d) for s, d in zip(src, dst) if s == agent_id})
+        if scenario.links.kind == 'ring_random':
+            # any agent may become a neighbour through a random extra link
+            extra = scenario.links.extra_pair_probability(n)
+            fixed = {s for s, _ in ins}
+            ins += [(j, extra) for j in range(n) if j != agent_id and j not in fixed]
+            outs = [k for k in range(n) if k != agent_id]
+        step = scenario.protocol.step
+        return cls(
+            agent_id=agent_id, n=n, productivity=float(scenario.agents.productivity[agent_id]),
+            in_links=tuple(j for j, _ in ins), in_probability=tuple(p for _, p in ins),
+            in_delay=tuple(overrides.get((j, agent_id), meas.delay_probabilities)
+                           for j, _ in ins),
+            out_links=tuple(outs), weights=scenario.protocol.weights,
+            mode=mode or scenario.protocol.mode, step_kind=step.kind, alpha=step.alpha,
+            step_a=step.a, step_b=step.b, noise=meas.noise, sigma_own=meas.sigma_own,
+            sigma_neighbor=meas.sigma_neighbor, max_delay=meas.max_delay,
+            retry_ticks=retry_ticks, seed=scenario.seed)
+
+    def step_at(self, t: int) -> float:
+        return self.alpha if self.step_kind == 'constant' else self.step_a / (t + self.step_b)
+
+
+@dataclass
+class _Measurement:
+    tick: int
+    queue: float
+    productivity: float
+    stamp_ns: int
+
+
+@dataclass
+class _Pending:
+    receiver: int
+    jobs: list[JobRecord]
+    tick: int
+    attempt: int = 0
+    last_sent: int = 0
+
+    @property
+    def work(self) -> float:
+        return sum(j.complexity for j in self.jobs)
+
+
+@dataclass(frozen=True)
+class Ack:
+    """The answer to a JobTransfer: accepted (now or before) or refused with a reason."""
+
+    accepted: bool
+    job_count: int
+    work: float
+    reason: str = ''
+    duplicate: bool = False
+
+
+@dataclass(frozen=True)
+class OutTransfer:
+    """A JobTransfer to send (first time or a retry)."""
+
+    transfer_id: int
+    receiver: int
+    tick: int
+    attempt: int
+    acked_below: int
+    jobs: tuple[JobRecord, ...]
+
+
+@dataclass
+class TickActions:
+    """What the node publishes after ``compute``."""
+
+    transfers: list[OutTransfer] = field(default_factory=list)
+    requests: list[tuple[int, float]] = field(default_factory=list)  # (giver, work)
+    delays: dict[int, int] = field(default_factory=dict)  # neighbour -> ticks
+    completed: list[int] = field(default_factory=list)
+    control: float = 0.0  # work units this tick's step asked for (sum of flows / p_i u_i)
+    step_size: float = 0.0
+
+
+class AgentCore:
+    """One agent: its queue, what it heard, its transfers, and the protocol step."""
+
+    def __init__(self, cfg: AgentConfig, *, initial_jobs: list[JobRecord] = (),
+                 initial_queue: float | None = None) -> None:
+        self.cfg = cfg
+        self.id = cfg.agent_id
+        self.p = cfg.productivity
+        # the agent's own stream: links it sees are drawn by the topology manager
+        self.rng = np.random.default_rng([cfg.seed, 1000 + cfg.agent_id])
+        self.queue = AgentQueue()
+        self.fluid_q = 0.0
+        if cfg.mode == 'jobs':
+            self.queue.add(list(initial_jobs))
+        else:
+            self.fluid_q = float(initial_queue if initial_queue is not None
+                                 else sum(j.complexity for j in initial_jobs))
+        self._in_index = {j: k for k, j in enumerate(cfg.in_links)}
+        self._fixed_open = {j for j, p in zip(cfg.in_links, cfg.in_probability) if p >= 1.0}
+        self._out = set(cfg.out_links)
+        self._heard: dict[int, deque[_Measurement]] = {j: deque(maxlen=cfg.max_delay + 4)
+                                                      for j in cfg.in_links}
+        self._topology: dict[int, set[int]] = {}   # tick -> open in-links
+        self._requests: list[tuple[int, int, float]] = []  # (requester, tick, work)
+        self._seen_requests: set[tuple[int, int]] = set()
+        self._pending: dict[int, _Pending] = {}
+        self._next_tid = 0
+        self._applied: dict[int, tuple[int, set[int]]] = {}  # sender -> (floor, ids >= floor)
+        self._batches: set[int] = set()
+        self._own_snapshot = 0.0
+        self.counters = dict.fromkeys((
+            'jobs_arrived', 'jobs_completed', 'jobs_sent', 'jobs_received', 'transfers_sent',
+            'transfers_retried', 'transfers_refused', 'duplicates', 'requests_served',
+            'measurements_used', 'measurements_refused', 'measurements_stale',
+            'topology_missing', 'work_clipped'), 0)
+        self.work = dict.fromkeys(('arrived', 'completed', 'sent', 'received'), 0.0)
+
+    # -- what the agent holds ---------------------------------------------------------------
+
+    @property
+    def queue_length(self) -> float:
+        return self.queue.work if self.cfg.mode == 'jobs' else self.fluid_q
+
+    @property
+    def pending_work(self) -> float:
+        return sum(p.work for p in self._pending.values())
+
+    @property
+    def pending_count(self) -> int:
+        return len(self._pending)
+
+    def pending_jobs(self) -> list[int]:
+        return [j.id for p in self._pending.values() for j in p.jobs]
+
+    def pending_transfers(self) -> dict[int, tuple[int, list[int]]]:
+        """transfer_id -> (receiver, job ids) of the transfers not yet acknowledged."""
+        return {tid: (p.receiver, [j.id for j in p.jobs]) for tid, p in self._pending.items()}
+
+    def has_applied(self, sender: int, transfer_id: int) -> bool:
+        """Whether this agent applied (sender, transfer_id): its jobs are then in this queue."""
+        floor, ids = self._applied.get(sender, (0, set()))
+        return transfer_id < floor or transfer_id in ids
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def on_load(self, topic_agent: int, agent_id: int, tick: int, queue: float,
+                productivity: float, stamp_ns: int) -> None:
+        """A neighbour's LoadStamped; raises MeasurementRefused (and counts) if unusable."""
+        reason = None
+        if agent_id != topic_agent:
+            reason = f'agent_id {agent_id} on the topic of agent {topic_agent}'
+        elif topic_agent not in self._in_index:
+            reason = f'agent {topic_agent} is not a neighbour in E_max'
+        elif not (math.isfinite(queue) and queue >= 0):
+            reason = f'queue_length {queue!r} is not a finite number >= 0'
+        elif not (math.isfinite(productivity) and productivity > 0):
+            reason = f'productivity {productivity!r} is not a finite number > 0'
+        if reason is not None:
+            self.counters['measurements_refused'] += 1
+            raise MeasurementRefused(reason)
+        self._heard[topic_agent].append(_Measurement(tick, queue, productivity, stamp_ns))
+
+    def on_topology(self, tick: int, sources, targets) -> None:
+        """The links open in ``tick``: keep the in-links of this agent."""
+        opened = {int(s) for s, d in zip(sources, targets) if int(d) == self.id}
+        self._topology[tick] = opened & set(self._in_index)
+        for old in [t for t in self._topology if t < tick - 4]:
+            del self._topology[old]
+
+    def on_request(self, requester: int, tick: int, work: float) -> bool:
+        """A pull from an agent that hears this one; served in the next ``compute``."""
+        if requester not in self._out or not (math.isfinite(work) and work > 0):
+            return False
+        key = (requester, tick)
+        if key in self._seen_requests:
+            return False
+        self._seen_requests.add(key)
+        self._requests.append((requester, tick, work))
+        return True
+
+    def on_transfer(self, sender: int, receiver: int, transfer_id: int, acked_below: int,
+                    jobs: list[JobRecord], tick: int) -> Ack:
+        """Apply a JobTransfer once; every copy is acknowledged."""
+        work = sum(j.complexity for j in jobs)
+        if receiver != self.id:
+            return Ack(False, len(jobs), work, f'addressed to agent {receiver}')
+        if self.cfg.mode != 'jobs':
+            return Ack(False, len(jobs), work, 'this agent runs the fluid (paper) mode')
+        if sender not in self._in_index and sender not in self._out:
+            self.counters['transfers_refused'] += 1
+            return Ack(False, len(jobs), work, f'agent {sender} is not a neighbour in E_max')
+        if any(not (math.isfinite(j.complexity) and j.complexity > 0) for j in jobs):
+            self.counters['transfers_refused'] += 1
+            return Ack(False, len(jobs), work, 'a job with a complexity that is not > 0')
+        floor, ids = self._applied.get(sender, (0, set()))
+        if transfer_id < floor or transfer_id in ids:
+            self.counters['duplicates'] += 1
+            return Ack(True, len(jobs), work, duplicate=True)
+        ids.add(transfer_id)
+        if acked_below > floor:
+            floor = acked_below
+            ids = {i for i in ids if i >= floor}
+        self._applied[sender] = (floor, ids)
+        self.queue.put_back(jobs, tick)
+        self.counters['jobs_received'] += len(jobs)
+        self.work['received'] += work
+        return Ack(True, len(jobs), work)
+
+    def on_ack(self, transfer_id: int, receiver: int, accepted: bool, tick: int) -> bool:
+        """The receiver's answer: forget an accepted transfer, take back a refused one."""
+        pending = self._pending.get(transfer_id)
+        if pending is None or pending.receiver != receiver:
+            return False
+        del self._pending[transfer_id]
+        if accepted:
+            self.counters['jobs_sent'] += len(pending.jobs)
+            self.work['sent'] += pending.work
+        else:
+            self.counters['transfers_refused'] += 1
+            self.queue.put_back(pending.jobs, tick)
+        return True
+
+    def on_arrivals(self, batch_id: int, jobs: list[JobRecord]) -> bool:
+        """New jobs from the job source; a batch id is applied once (True: it was new)."""
+        if batch_id in self._batches:
+            self.counters['duplicates'] += 1
+            return False
+        self._batches.add(batch_id)
+        if self.cfg.mode == 'jobs':
+            self.queue.add(jobs)
+        else:
+            self.fluid_q += sum(j.complexity for j in jobs)
+        self.counters['jobs_arrived'] += len(jobs)
+        self.work['arrived'] += sum(j.complexity for j in jobs)
+        return True
+
+    # -- the tick ---------------------------------------------------------------------------
+
+    def publish_state(self, t: int) -> float:
+        """Phase 1: the queue this agent reports for tick t (also its own measurement)."""
+        self._own_snapshot = self.queue_length
+        return self._own_snapshot
+
+    def _open_links(self, t: int) -> set[int]:
+        if t in self._topology:
+            return self._topology[t]
+        self.counters['topology_missing'] += 1
+        return set(self._fixed_open)
+
+    def _measure(self, j: int, t: int) -> tuple[_Measurement, int] | None:
+        """The measurement of j used in tick t, with its delay; None if none is fresh enough."""
+        heard = self._heard[j]
+        if not heard:
+            return None
+        pk = self.cfg.in_delay[self._in_index[j]]
+        d = int(self.rng.choice(len(pk), p=pk)) if len(pk) > 1 else 0
+        for m in reversed(heard):
+            if m.tick <= t - d:
+                delay = t - m.tick
+                if delay > self.cfg.max_delay:
+                    break
+                return m, delay
+        self.counters['measurements_stale'] += 1
+        return None
+
+    def compute(self, t: int) -> TickActions:
+        """Phase 2: the protocol step, transfers and requests, service; returns what to send."""
+        cfg = self.cfg
+        out = TickActions(step_size=cfg.step_at(t))
+        used: list[tuple[int, _Measurement]] = []
+        for j in sorted(self._open_links(t)):
+            got = self._measure(j, t)
+            if got is None:
+                continue
+            m, delay = got
+            used.append((j, m))
+            out.delays[j] = delay
+        self.counters['measurements_used'] += len(used)
+        own = self._own_snapshot + protocol.noise(self.rng, cfg.noise, cfg.sigma_own, ())
+        y_own = own / self.p
+        if used:
+            p_nb = np.array([m.productivity for _, m in used])
+            q_nb = np.array([m.queue for _, m in used])
+            q_nb = q_nb + protocol.noise(self.rng, cfg.noise, cfg.sigma_neighbor, len(used))
+            b = protocol.edge_weights(cfg.weights, p_nb, self.p)
+            if cfg.mode == 'jobs':
+                flows = protocol.link_flows(out.step_size, self.p, b, q_nb / p_nb, y_own)
+                out.control = float(flows.sum())
+                for (j, _), f in zip(used, flows):
+                    if f > 0:
+                        out.requests.append((j, float(f)))
+                    elif f < 0:
+                        self._push(j, -float(f), t, out)
+            else:
+                u = protocol.local_voting(out.step_size, b, q_nb / p_nb, y_own)
+                out.control = self.p * u
+                q = self.fluid_q + out.control
+                if q < 0:
+                    self.counters['work_clipped'] += 1
+                self.fluid_q = max(q, 0.0)
+        for requester, _, work in self._requests:
+            if cfg.mode == 'jobs' and self._push(requester, work, t, out):
+                self.counters['requests_served'] += 1
+        self._requests.clear()
+        self._seen_requests = {k for k in self._seen_requests if k[1] >= t - 4}
+        out.transfers.extend(self._retries(t))
+        self._serve(out)
+        return out
+
+    def _push(self, receiver: int, work: float, t: int, out: TickActions) -> bool:
+        # only the jobs mode moves work between agents (the fluid mode changes q_i alone)
+        jobs = self.queue.take(work, t, float(self.rng.random()))
+        if not jobs:
+            return False
+        tid = self._next_tid
+        self._next_tid += 1
+        self._pending[tid] = _Pending(receiver, jobs, t, 0, t)
+        self.counters['transfers_sent'] += 1
+        out.transfers.append(OutTransfer(tid, receiver, t, 0, self.acked_below, tuple(jobs)))
+        return True
+
+    @property
+    def acked_below(self) -> int:
+        return min(self._pending) if self._pending else self._next_tid
+
+    def _retries(self, t: int) -> list[OutTransfer]:
+        again = []
+        for tid, p in self._pending.items():
+            if t - p.last_sent >= self.cfg.retry_ticks and p.tick < t:
+                p.attempt += 1
+                p.last_sent = t
+                self.counters['transfers_retried'] += 1
+                again.append(OutTransfer(tid, p.receiver, p.tick, p.attempt, self.acked_below,
+                                         tuple(p.jobs)))
+        return again
+
+    def _serve(self, out: TickActions) -> None:
+        if self.cfg.mode == 'jobs':
+            done, served = self.queue.serve(self.p)
+            out.completed = done
+            self.counters['jobs_completed'] += len(done)
+            self.work['completed'] += served
+        else:
+            served = min(self.fluid_q, self.p)
+            self.fluid_q -= served
+            self.work['completed'] += served

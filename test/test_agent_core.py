@@ -1,0 +1,233 @@
+"""AgentCore (what a LoadAgent node runs) on an in-memory message bus: no ROS, all rules."""
+
+from __future__ import annotations
+
+import copy
+
+from hypothesis import given, settings, strategies as st
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO
+from lb_consensus import sim
+from lb_consensus.agent_core import (AgentConfig, AgentCore, AgentQueue, JobRecord,
+                                     MeasurementRefused)
+from lb_consensus.jobs import JobQueues
+from lb_consensus.scenario import load_scenario, parse_scenario
+
+SIX = yaml.safe_load((REPO / 'config' / 'six_node.yaml').read_text())
+
+
+def records(jobs: sim.Jobs, agent: int, offset: int = 0) -> list[JobRecord]:
+    sel = np.nonzero(jobs.agents == agent)[0]
+    return [JobRecord(int(offset + k), float(jobs.complexities[k]), 0, int(jobs.ticks[k]))
+            for k in sel]
+
+
+class Bus:
+    """Runs AgentCores tick by tick with perfect or lossy delivery, like the nodes do."""
+
+    def __init__(self, scenario, *, mode=None, drop=0.0, dup=0.0, seed=0):
+        self.s = scenario
+        self.rng = np.random.default_rng(seed)
+        self.drop, self.dup = drop, dup
+        init = sim.initial_jobs(scenario)
+        self.agents = [AgentCore(AgentConfig.from_scenario(scenario, i, mode=mode),
+                                 initial_jobs=records(init, i),
+                                 initial_queue=scenario.agents.initial_queue[i])
+                       for i in range(scenario.n)]
+        self.arrivals = sim.generate_jobs(scenario)
+        self.offset = init.count
+        self.src, self.dst, self.prob = scenario.links.edge_arrays(scenario.n)
+        self.acks: list = []
+        self.injected = init.count
+
+    def _lossy(self, items):
+        out = []
+        for item in items:
+            if self.rng.random() < self.drop:
+                continue
+            out.append(item)
+            if self.rng.random() < self.dup:
+                out.append(item)
+        return out
+
+    def tick(self, t):
+        states = [a.publish_state(t) for a in self.agents]
+        open_ = self.rng.random(len(self.prob)) < self.prob
+        for a in self.agents:
+            a.on_topology(t, self.src[open_], self.dst[open_])
+        for s, d in zip(self.src, self.dst):
+            a = self.agents[d]
+            a.on_load(int(s), int(s), t, states[s], self.s.agents.productivity[s], 0)
+        sel = np.nonzero(self.arrivals.ticks == t)[0]
+        for k in sel:
+            job = JobRecord(int(self.offset + k), float(self.arrivals.complexities[k]), 0, t)
+            self.agents[self.arrivals.agents[k]].on_arrivals(int(self.offset + k), [job])
+            self.injected += 1
+        sent, requests = [], []
+        for a in self.agents:
+            act = a.compute(t)
+            sent += [(a.id, tr) for tr in act.transfers]
+            requests += [(a.id, g, w) for g, w in act.requests]
+        for sender, tr in self._lossy(sent):
+            ack = self.agents[tr.receiver].on_transfer(sender, tr.receiver, tr.transfer_id,
+                                                       tr.acked_below, list(tr.jobs), t)
+            self.acks.append((sender, tr.transfer_id, tr.receiver, ack.accepted))
+        for sender, tid, receiver, ok in self._lossy(self.acks):
+            self.agents[sender].on_ack(tid, receiver, ok, t)
+        self.acks = []
+        for requester, giver, work in self._lossy(requests):
+            self.agents[giver].on_request(requester, t, work)
+
+    def ledger(self):
+        """(queued ids, in-flight ids, completed count): every job exactly once?
+
+        A transfer is in flight until its receiver applies it; the sender keeps it pending
+        until the ack arrives, which may be later (a lost ack), so applied-but-pending
+        transfers are counted in the receiver's queue only.
+        """
+        queued = [j for a in self.agents for j in a.queue.ids()]
+        pending = [j for a in self.agents
+                   for tid, (rcv, ids) in a.pending_transfers().items()
+                   if not self.agents[rcv].has_applied(a.id, tid) for j in ids]
+        completed = sum(a.counters['jobs_completed'] for a in self.agents)
+        return queued, pending, completed
+
+
+def loads(bus):
+    return np.array([a.queue_length / a.p for a in bus.agents])
+
+
+def test_fluid_six_node_reaches_consensus_like_the_simulator():
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    bus = Bus(s)
+    for t in range(150):
+        bus.tick(t)
+    x = loads(bus)
+    assert np.abs(x - x.mean()).max() < 3.0  # the simulator's floor is ~0.6 (sqrt 0.35)
+    x0 = np.array(s.agents.initial_queue) / np.array(s.agents.productivity)
+    assert np.abs(x0 - x0.mean()).max() > 2000
+
+
+def test_jobs_mode_conserves_every_job_and_balances():
+    s = load_scenario(REPO / 'config' / 'six_node.yaml').with_changes(ticks=200)
+    bus = Bus(s, mode='jobs')
+    total = bus.injected
+    for t in range(200):
+        bus.tick(t)
+        queued, pending, completed = bus.ledger()
+        assert len(queued) + len(pending) + completed == total
+        assert len(set(queued) | set(pending)) == len(queued) + len(pending)
+    x = loads(bus)
+    assert np.abs(x - x.mean()).max() < 0.05 * x.mean()
+    assert sum(a.counters['jobs_sent'] for a in bus.agents) > 1000
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), drop=st.floats(0, 0.4), dup=st.floats(0, 0.4),
+       arrivals=st.booleans())
+def test_lossy_duplicating_bus_still_exactly_once(seed, drop, dup, arrivals):
+    raw = copy.deepcopy(SIX)
+    raw['agents']['initial_queue'] = [60, 35, 23, 31, 74, 11]
+    raw['protocol']['mode'] = 'jobs'
+    raw['protocol']['step'] = {'kind': 'constant', 'alpha': 0.3}
+    raw['seed'] = seed % 1000
+    if arrivals:
+        raw['arrivals'] = {'kind': 'stream', 'count': 50, 'window': [0, 30],
+                           'complexity': {'kind': 'exponential', 'mean': 2.0}}
+    s = parse_scenario(raw)
+    bus = Bus(s, drop=drop, dup=dup, seed=seed)
+    for t in range(60):
+        bus.tick(t)
+        queued, pending, completed = bus.ledger()
+        ids = queued + pending
+        assert len(ids) == len(set(ids)), 'a job is in two places'
+        assert len(ids) + completed == bus.injected, 'a job was lost or doubled'
+
+
+def test_duplicate_transfer_applied_once_and_refusals_return_jobs():
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    cfg0 = AgentConfig.from_scenario(s, 0, mode='jobs')
+    cfg1 = AgentConfig.from_scenario(s, 1, mode='jobs')
+    a0 = AgentCore(cfg0)
+    a1 = AgentCore(cfg1, initial_jobs=[JobRecord(k, 1.0, 0, 0) for k in range(10)])
+    jobs = [JobRecord(100, 2.0, 0, 0), JobRecord(101, 3.0, 0, 0)]
+    first = a0.on_transfer(1, 0, 7, 0, jobs, 5)
+    again = a0.on_transfer(1, 0, 7, 0, jobs, 6)
+    assert first.accepted and not first.duplicate
+    assert again.accepted and again.duplicate
+    assert a0.queue.ids() == [100, 101] and a0.queue_length == pytest.approx(5.0)
+    # agent 3 is not an E_max neighbour of agent 0: refused, nothing applied
+    refused = a0.on_transfer(3, 0, 0, 0, [JobRecord(200, 1.0, 0, 0)], 6)
+    assert not refused.accepted and 'not a neighbour' in refused.reason
+    assert a0.queue.ids() == [100, 101]
+    # a refused push goes back to the sender's queue
+    a1.publish_state(0)
+    a1.on_topology(0, [3], [1])
+    a1.on_load(3, 3, 0, 0.0, 1.7, 0)
+    act = a1.compute(0)
+    assert act.transfers and act.transfers[0].receiver == 3
+    moved = [j.id for j in act.transfers[0].jobs]
+    assert a1.on_ack(act.transfers[0].transfer_id, 3, False, 1)
+    assert set(moved) <= set(a1.queue.ids())
+    assert a1.counters['transfers_refused'] == 1
+
+
+@pytest.mark.parametrize('args, reason', [
+    ((1, 2, 0, 10.0, 1.0, 0), 'agent_id 2 on the topic of agent 1'),
+    ((5, 5, 0, 10.0, 1.0, 0), 'agent 5 is not a neighbour'),
+    ((1, 1, 0, float('nan'), 1.0, 0), 'queue_length nan'),
+    ((1, 1, 0, -1.0, 1.0, 0), 'queue_length -1.0'),
+    ((1, 1, 0, 1.0, float('inf'), 0), 'productivity inf'),
+])
+def test_bad_measurements_change_nothing(args, reason):
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    a = AgentCore(AgentConfig.from_scenario(s, 0), initial_queue=5000.0)
+    with pytest.raises(MeasurementRefused, match=reason):
+        a.on_load(*args)
+    a.publish_state(0)
+    a.on_topology(0, [1, 2], [0, 0])
+    act = a.compute(0)
+    assert act.control == 0.0 and a.counters['measurements_refused'] == 1
+
+
+def test_closed_link_carries_nothing():
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    a = AgentCore(AgentConfig.from_scenario(s, 0, mode='jobs'),
+                  initial_jobs=[JobRecord(k, 1.0, 0, 0) for k in range(100)])
+    a.on_load(1, 1, 0, 0.0, 0.75, 0)
+    a.publish_state(0)
+    a.on_topology(0, [], [])  # link 1 -> 0 closed in tick 0
+    act = a.compute(0)
+    assert not act.transfers and not act.requests and act.delays == {}
+    a.on_load(1, 1, 1, 0.0, 0.75, 0)
+    a.publish_state(1)
+    a.on_topology(1, [1], [0])  # open in tick 1
+    act = a.compute(1)
+    assert act.transfers and act.transfers[0].receiver == 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(ops=st.lists(st.tuples(st.sampled_from(['add', 'serve', 'take']),
+                              st.floats(0.05, 3.0), st.floats(0, 0.999)), max_size=40))
+def test_agent_queue_follows_the_engine_rules(ops):
+    """One agent's queue in the node and the simulator's engine move and serve the same jobs."""
+    q, eng = AgentQueue(), JobQueues(1)
+    next_id = 0
+    for t, (op, x, u) in enumerate(ops):
+        if op == 'add':
+            q.add([JobRecord(next_id, x, 0, t)])
+            eng.add([0], [next_id], [x], t)
+            next_id += 1
+        elif op == 'serve':
+            done, _ = q.serve(x)
+            assert done == list(eng.serve([x], t).job_ids)
+        else:
+            taken = [j.id for j in q.take(x, t, u)]
+            moved = eng.take([0], [x], tick=t, round_up=np.array([u]))
+            assert taken == list(moved.job_ids)
+            eng.release(moved)
+        assert q.ids() == list(eng.queue(0))
+        assert q.work == pytest.approx(float(eng.queued_work()[0]), abs=1e-9)
