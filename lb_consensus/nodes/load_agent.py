@@ -1,33 +1,48 @@
-"""LoadAgent: one agent of the network; publishes its load every tick and hears its neighbours.
+"""LoadAgent: one agent of the network, a thin ROS 2 layer over ``agent_core.AgentCore``.
 
-This first version serves its queue at its productivity (q <- max(q - p, 0)) and keeps the
-latest LoadStamped from each in-neighbour with its stamp; the local voting step and job
-transfers arrive with the protocol core. Parameters (all read once, at start-up):
+Every tick it publishes its LoadStamped, keeps the latest measurements of its in-neighbours
+with their ticks, and half a tick later runs the local voting step of the core: in the
+``paper`` mode it changes its own queue (the fluid Nat_12), in the ``jobs`` mode it moves
+whole jobs to neighbours (JobTransfer, exactly once with acknowledgements and retries) or
+asks them for jobs (TransferRequest). It reports completed jobs and observed link delays.
 
-agent_id (int >= 0), neighbors (int[]: agents it listens to), productivity (float > 0),
-initial_queue (float >= 0), tick_period (s, > 0), ticks (int >= 0, 0 = until stopped),
-discovery_timeout (s >= 0: how long to wait for the neighbours before tick 0),
-summary (bool: print one JSON line with what it received when it stops).
+Parameters (read once at start-up; a bad value stops the node with one line):
+
+scenario (path of a scenario YAML; then agent_id is all it needs) | agent_id (int) |
+mode ('' = the scenario's, 'paper' or 'jobs') | tick_period (s) | ticks (0 = until stopped) |
+wait_for_start (bool: tick 0 comes from the launcher's RunControl on lb/control; otherwise
+the agent starts by itself once its neighbours are discovered, or after discovery_timeout) |
+retry_ticks | summary (print one JSON line at exit).
+Without a scenario file: neighbors (int[]), productivity, initial_queue, and the protocol's
+alpha and weights describe a one-agent view (links always open, no noise or delay).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
+from typing import Any
 
 from builtin_interfaces.msg import Time
-from lb_consensus_msgs.msg import LoadStamped
+from lb_consensus_msgs.msg import (ArrivalAck, Job, JobArrivals, JobsCompleted, JobTransfer,
+                                   LinkDelay, LoadStamped, RunControl, TopologyUpdate,
+                                   TransferAck, TransferRequest)
+import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rcl_interfaces.msg import ParameterDescriptor
 
-from lb_consensus.nodes.qos import LOAD_QOS
-from lb_consensus.topics import load_topic
+from lb_consensus import sim
+from lb_consensus.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
+from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
+from lb_consensus.scenario import load_scenario, parse_scenario, Scenario, ScenarioError
+from lb_consensus import topics
 
-__all__ = ['LoadAgent', 'ParameterError', 'main']
+__all__ = ['LoadAgent', 'ParameterError', 'main', 'jobs_from_msg', 'jobs_to_msg']
 
 
 class ParameterError(ValueError):
@@ -38,122 +53,342 @@ def stamp_to_ns(stamp: Time) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
-class LoadAgent(Node):
-    """One agent: its queue, its productivity and what it last heard from each neighbour."""
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
-    def __init__(self, **kwargs) -> None:
+
+def jobs_to_msg(jobs) -> list[Job]:
+    return [Job(id=j.id, complexity=j.complexity, arrival_stamp=ns_to_stamp(j.arrival_ns),
+                arrival_tick=max(j.arrival_tick, 0)) for j in jobs]
+
+
+def jobs_from_msg(jobs: list[Job]) -> list[JobRecord]:
+    return [JobRecord(int(j.id), float(j.complexity), stamp_to_ns(j.arrival_stamp),
+                      int(j.arrival_tick)) for j in jobs]
+
+
+def initial_records(scenario: Scenario, agent_id: int) -> list[JobRecord]:
+    """This agent's initial jobs, with the ids the simulator gives them."""
+    init = sim.initial_jobs(scenario)
+    sel = np.nonzero(init.agents == agent_id)[0]
+    return [JobRecord(int(k), float(init.complexities[k]), 0, 0) for k in sel]
+
+
+class LoadAgent(Node):
+    """One agent: publishes its load, hears its neighbours, runs the core's step per tick."""
+
+    def __init__(self, **kwargs: Any) -> None:
         kwargs.setdefault('node_name', 'load_agent')
         super().__init__(**kwargs)
-        self.agent_id = self._int_param('agent_id', 0, 'this agent\'s id', minimum=0)
-        self.neighbors = self._neighbors_param()
-        self.productivity = self._float_param('productivity', 1.0,
-                                              'work units served per tick', positive=True)
-        self.queue = self._float_param('initial_queue', 0.0, 'work units queued at start')
-        self.tick_period = self._float_param('tick_period', 0.1, 'seconds per tick',
-                                             positive=True)
-        self.max_ticks = self._int_param('ticks', 0, 'ticks to run, 0 = until stopped',
-                                         minimum=0)
-        self.discovery_timeout = self._float_param(
-            'discovery_timeout', 5.0, 'seconds to wait for the neighbours before tick 0')
-        self.print_summary = self.declare_parameter(
-            'summary', False, ParameterDescriptor(description='print a JSON summary at exit')
-        ).value
+        self.agent_id = self._param('agent_id', 0, 'this agent\'s id', int, minimum=0)
+        path = self._param('scenario', '', 'scenario YAML file (empty: the parameters below)',
+                           str)
+        mode = self._param('mode', '', "'' (the scenario's), 'paper' or 'jobs'", str)
+        if mode not in ('', 'paper', 'jobs'):
+            raise ParameterError(f"parameter mode: {mode!r} is not one of '', paper, jobs")
+        self.tick_period = self._param('tick_period', 0.1, 'seconds per tick', float,
+                                       positive=True)
+        self.max_ticks = self._param('ticks', 0, 'ticks to run, 0 = until stopped', int,
+                                     minimum=0)
+        self.wait_for_start = self._param('wait_for_start', False,
+                                          'take tick 0 from the launcher (lb/control)', bool)
+        self.discovery_timeout = self._param('discovery_timeout', 5.0,
+                                             'seconds to wait for the neighbours', float)
+        retry = self._param('retry_ticks', 3, 'ticks before an unacknowledged transfer is '
+                            'sent again', int, minimum=1)
+        self.print_summary = self._param('summary', False, 'print a JSON summary at exit', bool)
+        try:
+            if path:
+                self.scenario = load_scenario(path)
+            else:
+                self.scenario = self._scenario_from_parameters()
+            cfg = AgentConfig.from_scenario(self.scenario, self.agent_id, mode=mode or None,
+                                            retry_ticks=retry)
+        except ScenarioError as err:
+            raise ParameterError(str(err)) from None
+        self.mode = cfg.mode
+        self.core = AgentCore(cfg, initial_jobs=initial_records(self.scenario, self.agent_id)
+                              if cfg.mode == 'jobs' else (),
+                              initial_queue=self.scenario.agents.initial_queue[self.agent_id])
+        self._all_links_open = not path  # a parameter-only agent hears its neighbours always
 
         self.tick = 0
         self.done = False
-        self.latest: dict[int, LoadStamped] = {}
-        self.received: dict[int, int] = {j: 0 for j in self.neighbors}
-        self.latency_ms: dict[int, list[float]] = {j: [] for j in self.neighbors}
+        self.start_ns: int | None = None
+        self._next_phase = 0
+        self.missed_phases = 0
+        self.received: dict[int, int] = {j: 0 for j in cfg.in_links}
+        self.latency_ms: dict[int, list[float]] = {j: [] for j in cfg.in_links}
+        self._last_heard: dict[int, LoadStamped] = {}
 
-        self._pub = self.create_publisher(LoadStamped, load_topic(self.agent_id), LOAD_QOS)
-        for j in self.neighbors:
-            self.create_subscription(LoadStamped, load_topic(j),
-                                     lambda msg, j=j: self._on_load(j, msg), LOAD_QOS)
-        self._started_at = time.monotonic()
-        self._ticking = False
-        self._timer = self.create_timer(self.tick_period, self._on_timer)
+        i = self.agent_id
+        self._pub_load = self.create_publisher(LoadStamped, topics.load_topic(i), LOAD_QOS)
+        self._pub_done = self.create_publisher(JobsCompleted, topics.completed_topic(i),
+                                               LOAD_QOS)
+        self._pub_delay = self.create_publisher(LinkDelay, topics.delay_topic(i), LOAD_QOS)
+        self._pub_arrival_ack = self.create_publisher(ArrivalAck, topics.ARRIVAL_ACK_TOPIC,
+                                                      CONTROL_QOS)
+        self._pubs: dict[tuple[type, str], Any] = {}
+        self._load_subs: dict[int, Any] = {}
+        if self.scenario.links.kind == 'ring_random':
+            n = self.scenario.n
+            # the ring is E_max's fixed part; random extra links subscribe while open
+            self._ring = {(i - 1) % n, (i + 1) % n}
+        else:
+            self._ring = set(cfg.in_links)
+        for j in sorted(self._ring):
+            self._subscribe_load(j)
+        self.create_subscription(JobTransfer, topics.transfer_topic(i), self._on_transfer,
+                                 CONTROL_QOS)
+        self.create_subscription(TransferAck, topics.transfer_ack_topic(i), self._on_ack,
+                                 CONTROL_QOS)
+        self.create_subscription(TransferRequest, topics.request_topic(i), self._on_request,
+                                 CONTROL_QOS)
+        self.create_subscription(JobArrivals, topics.arrivals_topic(i), self._on_arrivals,
+                                 CONTROL_QOS)
+        self.create_subscription(TopologyUpdate, topics.TOPOLOGY_TOPIC, self._on_topology,
+                                 CONTROL_QOS)
+        self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
+                                 RUN_CONTROL_QOS)
+        self._created_ns = time.monotonic_ns()
+        self._timer = self.create_timer(self.tick_period / 2, self._on_timer)
 
     # -- parameters -------------------------------------------------------------------------
 
-    def _int_param(self, name: str, default: int, text: str, *, minimum: int) -> int:
-        value = self.declare_parameter(name, default, ParameterDescriptor(description=text)).value
-        if not isinstance(value, int) or value < minimum:
-            raise ParameterError(f'parameter {name}: {value!r} is not an integer >= {minimum}')
-        return value
-
-    def _float_param(self, name: str, default: float, text: str, *,
-                     positive: bool = False) -> float:
+    def _param(self, name: str, default, text: str, kind: type, *, minimum: int | None = None,
+               positive: bool = False):
         value = self.declare_parameter(
-            name, float(default),
-            ParameterDescriptor(description=text, dynamic_typing=True)).value
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParameterError(f'parameter {name}: {value!r} is not a number')
-        value = float(value)
-        bad = not value == value or value in (float('inf'), float('-inf'))
-        if bad or (value <= 0 if positive else value < 0):
-            allowed = '> 0' if positive else '>= 0'
-            raise ParameterError(f'parameter {name}: {value!r} is not a finite number {allowed}')
+            name, default, ParameterDescriptor(description=text,
+                                               dynamic_typing=kind is float)).value
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                    not math.isfinite(value) or (value <= 0 if positive else value < 0):
+                rng = '> 0' if positive else '>= 0'
+                raise ParameterError(f'parameter {name}: {value!r} is not a finite number '
+                                     f'{rng}')
+            return float(value)
+        if kind is int and (isinstance(value, bool) or not isinstance(value, int) or
+                            (minimum is not None and value < minimum)):
+            raise ParameterError(f'parameter {name}: {value!r} is not an integer >= {minimum}')
+        if kind in (str, bool) and not isinstance(value, kind):
+            raise ParameterError(f'parameter {name}: {value!r} is not a {kind.__name__}')
         return value
 
-    def _neighbors_param(self) -> list[int]:
+    def _scenario_from_parameters(self) -> Scenario:
         self.declare_parameter('neighbors', Parameter.Type.INTEGER_ARRAY, ParameterDescriptor(
-            description='ids of the agents this agent hears (its in-neighbours in E_max)'))
+            description='ids of the agents this agent hears (no scenario file)'))
         param = self.get_parameter_or('neighbors', Parameter('neighbors', value=[]))
-        value = list(param.value) if param.value is not None else []
-        if any(not isinstance(j, int) or j < 0 for j in value):
-            raise ParameterError(f'parameter neighbors: {value!r} is not a list of agent ids >= 0')
-        if self.agent_id in value:
-            raise ParameterError(f'parameter neighbors: {value!r} contains the agent itself '
-                                 f'({self.agent_id})')
-        if len(set(value)) != len(value):
-            raise ParameterError(f'parameter neighbors: {value!r} repeats an agent')
-        return value
+        neighbors = list(param.value) if param.value is not None else []
+        if any(not isinstance(j, int) or j < 0 for j in neighbors):
+            raise ParameterError(f'parameter neighbors: {neighbors!r} is not a list of agent '
+                                 'ids >= 0')
+        if self.agent_id in neighbors:
+            raise ParameterError(f'parameter neighbors: {neighbors!r} contains the agent '
+                                 f'itself ({self.agent_id})')
+        if len(set(neighbors)) != len(neighbors):
+            raise ParameterError(f'parameter neighbors: {neighbors!r} repeats an agent')
+        p = self._param('productivity', 1.0, 'work units served per tick', float,
+                        positive=True)
+        q0 = self._param('initial_queue', 0.0, 'work units queued at start', float)
+        alpha = self._param('alpha', 0.1, 'step size', float, positive=True)
+        weights = self._param('weights', 'paper', 'weight rule: paper, unit, harmonic', str)
+        n = max([self.agent_id, *neighbors]) + 1
+        prod = [1.0] * n
+        prod[self.agent_id] = p
+        queues = [0.0] * n
+        queues[self.agent_id] = q0
+        edges = [[j, self.agent_id] for j in neighbors] or [[self.agent_id, (self.agent_id + 1)
+                                                            % max(n, 2)]]
+        if n < 2:
+            prod.append(1.0)
+            queues.append(0.0)
+        return parse_scenario({
+            'name': f'agent_{self.agent_id}',
+            'agents': {'productivity': prod, 'initial_queue': queues},
+            'links': {'kind': 'list', 'edges': edges},
+            'protocol': {'weights': weights, 'step': alpha},
+            'ticks': max(self.max_ticks, 1)})
+
+    # -- links ------------------------------------------------------------------------------
+
+    def _subscribe_load(self, j: int) -> None:
+        if j not in self._load_subs:
+            self._load_subs[j] = self.create_subscription(
+                LoadStamped, topics.load_topic(j), lambda msg, j=j: self._on_load(j, msg),
+                LOAD_QOS)
+
+    def _publisher(self, kind: type, topic: str):
+        key = (kind, topic)
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.create_publisher(kind, topic, CONTROL_QOS)
+        return pub
 
     # -- callbacks --------------------------------------------------------------------------
 
     def _on_load(self, j: int, msg: LoadStamped) -> None:
-        if msg.agent_id != j:
-            return  # a message on j's topic that does not say it is from j
+        try:
+            self.core.on_load(j, int(msg.agent_id), int(msg.tick), float(msg.queue_length),
+                              float(msg.productivity), stamp_to_ns(msg.header.stamp))
+        except MeasurementRefused as err:
+            self.get_logger().warning(f'measurement dropped: {err}', throttle_duration_sec=5.0)
+            return
         now_ns = self.get_clock().now().nanoseconds
-        self.latest[j] = msg
-        self.received[j] += 1
-        self.latency_ms[j].append((now_ns - stamp_to_ns(msg.header.stamp)) / 1e6)
+        self.received[j] = self.received.get(j, 0) + 1
+        self.latency_ms.setdefault(j, []).append(
+            (now_ns - stamp_to_ns(msg.header.stamp)) / 1e6)
+        self._last_heard[j] = msg
+
+    def _on_topology(self, msg: TopologyUpdate) -> None:
+        self.core.on_topology(int(msg.tick), msg.source_agents, msg.target_agents)
+        if self.scenario.links.kind == 'ring_random':
+            # random extra links: subscribe while open (transient local: the latest load
+            # arrives at once), drop the subscription when the link closes
+            i = self.agent_id
+            opened = {int(s) for s, d in zip(msg.source_agents, msg.target_agents)
+                      if int(d) == i}
+            for j in opened - set(self._load_subs):
+                self._subscribe_load(j)
+            for j in set(self._load_subs) - opened - self._ring:
+                self.destroy_subscription(self._load_subs.pop(j))
+
+    def _on_control(self, msg: RunControl) -> None:
+        if not self.wait_for_start or self.start_ns is not None:
+            return
+        self.tick_period = float(msg.tick_period) or self.tick_period
+        if msg.ticks:
+            self.max_ticks = int(msg.ticks)
+        self.start_ns = stamp_to_ns(msg.start_time)
+        self._timer.cancel()
+        self._timer = self.create_timer(self.tick_period / 2, self._on_timer)
+
+    def _on_transfer(self, msg: JobTransfer) -> None:
+        ack = self.core.on_transfer(int(msg.sender), int(msg.receiver), int(msg.transfer_id),
+                                    int(msg.acked_below), jobs_from_msg(msg.jobs), self.tick)
+        if not ack.accepted:
+            self.get_logger().warning(f'transfer {msg.transfer_id} from {msg.sender} refused: '
+                                      f'{ack.reason}', throttle_duration_sec=5.0)
+        reply = TransferAck(transfer_id=msg.transfer_id, sender=msg.sender,
+                            receiver=self.agent_id, tick=self.tick, accepted=ack.accepted,
+                            job_count=ack.job_count, work=ack.work, reason=ack.reason)
+        reply.header.stamp = self.get_clock().now().to_msg()
+        self._publisher(TransferAck, topics.transfer_ack_topic(int(msg.sender))).publish(reply)
+
+    def _on_ack(self, msg: TransferAck) -> None:
+        self.core.on_ack(int(msg.transfer_id), int(msg.receiver), bool(msg.accepted),
+                         self.tick)
+
+    def _on_request(self, msg: TransferRequest) -> None:
+        if int(msg.giver) == self.agent_id:
+            self.core.on_request(int(msg.requester), int(msg.tick), float(msg.work))
+
+    def _on_arrivals(self, msg: JobArrivals) -> None:
+        if int(msg.target_agent) != self.agent_id:
+            return
+        self.core.on_arrivals(int(msg.batch_id), jobs_from_msg(msg.jobs))
+        ack = ArrivalAck(batch_id=msg.batch_id, agent_id=self.agent_id, tick=self.tick,
+                         job_count=len(msg.jobs))
+        ack.header.stamp = self.get_clock().now().to_msg()
+        self._pub_arrival_ack.publish(ack)
+
+    # -- the tick ---------------------------------------------------------------------------
 
     def _neighbours_discovered(self) -> bool:
-        return all(self.count_publishers(load_topic(j)) > 0 for j in self.neighbors) and (
-            self._pub.get_subscription_count() >= len(self.neighbors))
+        subs = list(self._load_subs)
+        return all(self.count_publishers(topics.load_topic(j)) > 0 for j in subs) and (
+            self._pub_load.get_subscription_count() >= len(subs))
 
     def _on_timer(self) -> None:
         if self.done:
             return
-        if not self._ticking:
-            waited = time.monotonic() - self._started_at
+        now = self.get_clock().now().nanoseconds
+        if self.start_ns is None:
+            if self.wait_for_start:
+                return
+            waited = (time.monotonic_ns() - self._created_ns) / 1e9
             if not self._neighbours_discovered() and waited < self.discovery_timeout:
                 return
-            self._ticking = True
-        self._publish_state()
-        self.queue = max(self.queue - self.productivity, 0.0)
-        self.tick += 1
-        if self.max_ticks and self.tick >= self.max_ticks:
-            self.done = True
+            self.start_ns = now
+        half = self.tick_period / 2 * 1e9
+        due = int((now - self.start_ns) // half)
+        if due < self._next_phase:
+            return
+        if due > self._next_phase + 1:
+            self.missed_phases += due - self._next_phase - 1
+        # run every phase up to now (late timers catch up, in order)
+        while self._next_phase <= due and not self.done:
+            phase = self._next_phase
+            self._next_phase += 1
+            if phase % 2 == 0:
+                self._publish_state(phase // 2)
+            else:
+                self._compute(phase // 2)
 
-    def _publish_state(self) -> None:
+    def _publish_state(self, t: int) -> None:
+        self.tick = t
+        core = self.core
+        q = core.publish_state(t)
         msg = LoadStamped()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.header.frame_id = f'agent_{self.agent_id}'
         msg.agent_id = self.agent_id
-        msg.tick = self.tick
-        msg.queue_length = self.queue
-        msg.productivity = self.productivity
-        msg.load = self.queue / self.productivity
-        self._pub.publish(msg)
+        msg.tick = t
+        msg.queue_length = q
+        msg.productivity = core.p
+        msg.load = q / core.p
+        c, w = core.counters, core.work
+        msg.jobs_queued = len(core.queue)
+        msg.jobs_arrived = c['jobs_arrived']
+        msg.jobs_completed = c['jobs_completed']
+        msg.jobs_sent = c['jobs_sent']
+        msg.jobs_received = c['jobs_received']
+        msg.work_completed = w['completed']
+        msg.work_sent = w['sent']
+        msg.work_received = w['received']
+        msg.transfers_pending = core.pending_count
+        msg.work_pending = core.pending_work
+        msg.step_size = self._last_step
+        msg.control = self._last_control
+        self._pub_load.publish(msg)
+
+    _last_step = 0.0
+    _last_control = 0.0
+
+    def _compute(self, t: int) -> None:
+        if self._all_links_open:
+            self.core.on_topology(t, list(self.core.cfg.in_links),
+                                  [self.agent_id] * len(self.core.cfg.in_links))
+        act = self.core.compute(t)
+        self._last_step, self._last_control = act.step_size, act.control
+        now = self.get_clock().now().to_msg()
+        for tr in act.transfers:
+            msg = JobTransfer(transfer_id=tr.transfer_id, sender=self.agent_id,
+                              receiver=tr.receiver, tick=tr.tick, attempt=tr.attempt,
+                              acked_below=tr.acked_below, jobs=jobs_to_msg(tr.jobs))
+            msg.header.stamp = now
+            self._publisher(JobTransfer, topics.transfer_topic(tr.receiver)).publish(msg)
+        for giver, work in act.requests:
+            msg = TransferRequest(requester=self.agent_id, giver=giver, tick=t, work=work)
+            msg.header.stamp = now
+            self._publisher(TransferRequest, topics.request_topic(giver)).publish(msg)
+        if act.completed:
+            msg = JobsCompleted(agent_id=self.agent_id, tick=t, job_ids=act.completed)
+            msg.header.stamp = now
+            self._pub_done.publish(msg)
+        if act.delays:
+            msg = LinkDelay(agent_id=self.agent_id, tick=t, neighbors=list(act.delays),
+                            delay_ticks=list(act.delays.values()))
+            msg.header.stamp = now
+            self._pub_delay.publish(msg)
+        if self.max_ticks and t + 1 >= self.max_ticks:
+            self.done = True
 
     def summary(self) -> dict:
-        """What this agent sent and heard: ticks, and per neighbour count, last load, latency."""
+        """What this agent did and heard: per neighbour count, last load, latency."""
         heard = {}
-        for j in self.neighbors:
-            lat = sorted(self.latency_ms[j])
-            last = self.latest.get(j)
+        for j in sorted(self.received):
+            lat = sorted(self.latency_ms.get(j, []))
+            last = self._last_heard.get(j)
             heard[str(j)] = {
                 'messages': self.received[j],
                 'last_tick': int(last.tick) if last else None,
@@ -161,8 +396,10 @@ class LoadAgent(Node):
                 'latency_ms_p50': lat[len(lat) // 2] if lat else None,
                 'latency_ms_max': lat[-1] if lat else None,
             }
-        return {'agent': self.agent_id, 'ticks_published': self.tick, 'queue': self.queue,
-                'heard': heard}
+        return {'agent': self.agent_id, 'ticks_published': self.tick + 1 if self.start_ns
+                else 0, 'queue': self.core.queue_length, 'mode': self.mode,
+                'missed_phases': self.missed_phases, 'counters': self.core.counters,
+                'pending_jobs': len(self.core.pending_jobs()), 'heard': heard}
 
 
 def main(args: list[str] | None = None) -> int:
@@ -170,9 +407,9 @@ def main(args: list[str] | None = None) -> int:
     node = None
     try:
         node = LoadAgent()
-        # Stop after the last tick plus a grace period so neighbours still hear it.
         while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.1)
+            rclpy.spin_once(node, timeout_sec=0.05)
+        # a grace period: neighbours still hear the last tick, pending acks come back
         grace_end = time.monotonic() + 3 * node.tick_period + 0.5
         while rclpy.ok() and time.monotonic() < grace_end:
             rclpy.spin_once(node, timeout_sec=0.05)

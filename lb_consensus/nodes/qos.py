@@ -4,15 +4,16 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['LOAD_QOS', 'CONTROL_QOS']
+__all__ = ['LOAD_QOS', 'CONTROL_QOS', 'RUN_CONTROL_QOS']
 
 # Loads are periodic state: the newest few matter. Reliable so that a recorder and an
-# analysis see every tick on a healthy link; a best-effort reader still matches.
+# analysis see every tick on a healthy link; a best-effort reader still matches. Transient
+# local so that a subscription made when a random link opens gets the latest load at once.
 LOAD_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=10,
+    depth=4,
     reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
 # Jobs, acknowledgements, arrivals and topology: nothing may be dropped by the middleware
@@ -22,4 +23,12 @@ CONTROL_QOS = QoSProfile(
     depth=1000,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
+)
+
+# The launcher's RunControl: one message per run that late joiners (agents, recorder) get.
+RUN_CONTROL_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
