@@ -177,8 +177,7 @@ def _categorical(rng: np.random.Generator, cum: np.ndarray, size: int) -> np.nda
     if size == 0 or cum.shape[0] == 0:
         return d
     if np.all((cum == 0.0) | (cum == 0.5) | (cum == 1.0)):
-        half = np.unpackbits(np.frombuffer(rng.bytes((size + 7) // 8), dtype=np.uint8),
-                             count=size)  # 1 iff U >= 1/2
+        half = _random_bits(rng, size)  # 1 iff U >= 1/2
         for c in cum:
             if c.size == 1:
                 if c[0] == 0.5:
@@ -216,6 +215,58 @@ def _categorical(rng: np.random.Generator, cum: np.ndarray, size: int) -> np.nda
     return d
 
 
+def _random_bits(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``size`` fair random bits (uint8 0/1)."""
+    return np.unpackbits(np.frombuffer(rng.bytes((size + 7) // 8), dtype=np.uint8),
+                         count=size)
+
+
+def _small_ints(rng: np.random.Generator, k: int, size: int) -> np.ndarray:
+    """``size`` integers uniform on [0, k), k <= 2^16, as uint16, exactly.
+
+    Lemire's multiply-shift on 16-bit words of the bit generator's raw output: x k >> 16
+    with the words whose low half falls below 2^16 mod k redrawn (fewer than k / 2^16 of
+    them), which makes every value equally likely. About 4x ``rng.integers`` here.
+    """
+    def words(m: int) -> np.ndarray:
+        return rng.bit_generator.random_raw((m + 3) // 4).view(np.uint16)[:m]
+
+    m = words(size).astype(np.uint32)
+    m *= np.uint32(k)
+    out = (m >> 16).astype(np.uint16)
+    thresh = (1 << 16) % k
+    if thresh:
+        bad = np.flatnonzero((m & np.uint32(0xFFFF)) < thresh)
+        while len(bad):
+            m2 = words(len(bad)).astype(np.uint32) * np.uint32(k)
+            ok = (m2 & np.uint32(0xFFFF)) >= thresh
+            out[bad[ok]] = m2[ok] >> 16
+            bad = bad[~ok]
+    return out
+
+
+def _standard_normal(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``size`` standard normals (float64) by Box-Muller, about 3x numpy's ziggurat here.
+
+    The radius ``sqrt(-2 log U)`` uses a float64 U (tail to ~8.5 sigma), the angle a
+    float32 uniform and float32 cos/sin (relative error ~1e-7, far below any use here).
+    """
+    h = (size + 1) // 2
+    r = rng.random(h)
+    np.subtract(1.0, r, out=r)  # (0, 1]
+    np.log(r, out=r)
+    r *= -2.0
+    np.sqrt(r, out=r)
+    th = rng.random(h, dtype=np.float32)
+    th *= np.float32(2.0 * np.pi)
+    z = np.empty(2 * h)
+    np.cos(th, out=z[:h], casting='unsafe')
+    np.sin(th, out=z[h:], casting='unsafe')
+    z[:h] *= r
+    z[h:] *= r
+    return z[:size]
+
+
 # -- the network over R replicas: precomputed link arrays and per-tick draws ---------------
 
 @dataclass
@@ -236,6 +287,7 @@ class _Draws:
     noise_fixed: np.ndarray | float  # (R*Ef,) neighbour-queue noise per link
     noise_extra: np.ndarray | float  # (2M,)
     noise_agent: np.ndarray | None  # (N,) standard normals, 'agent' sampling
+    pair_ab: np.ndarray | None = None  # (3M,) [pair_a..., pair_b..., pair_a...] (base)
 
 
 @dataclass
@@ -260,7 +312,19 @@ class _Network:
         self.rule = scenario.protocol.weights
         links, meas = scenario.links, scenario.measurement
         src, dst, prob = links.edge_arrays(n)
+        # fixed links in slot order: slot k holds each target's k-th in-link, by target;
+        # when every agent has the same in-degree S the per-agent sum over the fixed links
+        # is a (S, n) reshape and a sum instead of a scatter (the ring: S = 2)
+        slot = np.zeros(len(dst), dtype=np.int64)
+        if len(dst):
+            by_dst = np.argsort(dst, kind='stable')
+            first = np.searchsorted(dst[by_dst], dst[by_dst], side='left')
+            slot[by_dst] = np.arange(len(dst)) - first
+        order = np.lexsort((dst, slot))
+        src, dst, prob = src[order], dst[order], prob[order]
         self.src, self.dst, self.prob = src, dst, prob
+        deg = np.bincount(dst, minlength=n)
+        self.slots = int(deg[0]) if len(dst) and np.all(deg == deg[0]) else 0
         self.offs = (np.arange(replicas, dtype=np.int64) * n)[:, None]
         self.src_fixed = (self.offs + src[None, :]).ravel()
         self.dst_fixed = (self.offs + dst[None, :]).ravel()
@@ -283,6 +347,9 @@ class _Network:
                         'links (per-link delays apply to the listed links or the ring)')
                 per[:, index[(s, t)]] = np.cumsum(ps)[:-1]
             self.delay_cum_fixed = np.tile(per, (1, replicas))
+        self.delay_half = bool(self.D == 2 and self.delay_cum_fixed.shape == (1, 1)
+                               and self.delay_cum_fixed[0, 0] == 0.5
+                               and self.delay_cum_extra[0, 0] == 0.5)
         self.noise_kind = meas.noise
         self.sigma_own, self.sigma_nb = meas.sigma_own, meas.sigma_neighbor
         noisy = meas.noise != 'none' and (self.sigma_own > 0 or self.sigma_nb > 0)
@@ -322,29 +389,48 @@ class _Network:
         pair_a = pair_b = None
         if K:
             n = self.n
-            a = rng.integers(0, n, (R, K))
-            # b uniform among the other n - 1 agents: (a, b) uniform over unordered pairs
-            b = a + rng.integers(1, n, (R, K))
-            b -= n * (b >= n)
-            a += self.offs
-            b += self.offs
-            pair_a, pair_b = a.ravel(), b.ravel()
+            # one draw per pair: a uniform, b uniform among the other n - 1 agents, so
+            # (a, b) is uniform over ordered pairs of distinct agents
+            ab = np.empty((3, R, K), dtype=np.int64)  # rows a, b, a
+            a, b = ab[0], ab[1]
+            if n <= 1 << 15:  # 16-bit draws; a + offset < 2^16 and wraps below n
+                a16 = _small_ints(rng, n, R * K).reshape(R, K)
+                b16 = _small_ints(rng, n - 1, R * K).reshape(R, K)
+                b16 += np.uint16(1)
+                b16 += a16
+                np.minimum(b16, b16 - np.uint16(n), out=b16)  # b - n wraps above b if b < n
+                np.add(a16, self.offs, out=a)
+                np.add(b16, self.offs, out=b)
+            else:
+                a[...] = rng.integers(0, n, (R, K))
+                np.add(a, rng.integers(1, n, (R, K)), out=b)
+                b -= n * (b >= n)
+                a += self.offs
+                b += self.offs
+            ab[2] = a
+            ab = ab.reshape(-1)  # [a..., b..., a...]: [:2M] targets, [M:] sources
+            pair_a, pair_b = ab[:R * K], ab[R * K:2 * R * K]
         delay_f = delay_x = None
-        if self.D > 1:
+        if self.D > 1 and self.delay_half:  # delays 0/1 with probability 1/2: one bit each
+            bits = _random_bits(rng, R * self.Ef + 2 * R * K)
+            delay_f = bits[:R * self.Ef]
+            if K:
+                delay_x = bits[R * self.Ef:]
+        elif self.D > 1:
             delay_f = _categorical(rng, self.delay_cum_fixed, R * self.Ef)
             if K:
                 delay_x = _categorical(rng, self.delay_cum_extra, 2 * R * K)
         noise_own = noise_f = noise_x = 0.0
         noise_agent = None
         if self.noisy and self.aggregate:
-            noise_agent = rng.standard_normal(N)
+            noise_agent = _standard_normal(rng, N)
         elif self.noisy:
             noise_own = protocol.noise(rng, self.noise_kind, self.sigma_own, N)
             noise_f = protocol.noise(rng, self.noise_kind, self.sigma_nb, R * self.Ef)
             if K:
                 noise_x = protocol.noise(rng, self.noise_kind, self.sigma_nb, 2 * R * K)
         return _Draws(open_fixed, pair_a, pair_b, delay_f, delay_x, noise_own, noise_f,
-                      noise_x, noise_agent)
+                      noise_x, noise_agent, ab if K else None)
 
     def _fixed(self, delay, open_mask, noise) -> _Group:
         return _Group(self.src_fixed, self.dst_fixed, self.b_fixed, self.invp_src_fixed,
@@ -388,22 +474,34 @@ class _Network:
         q *= g.invp_src
         return q, x_own[g.dst]
 
-    def control(self, groups: list[_Group], draws: _Draws, hist: np.ndarray,
-                x: np.ndarray, alpha: float) -> np.ndarray:
+    def control(self, draws: _Draws, hist: np.ndarray, x: np.ndarray,
+                alpha: float) -> np.ndarray:
         """u for every agent of every replica (load units), flat (N,): eq. Nat_7."""
         if self.fast:
-            return self._control_fast(groups, draws, hist, x, alpha)
+            return self._control_fast(draws, hist, x, alpha)
         N = self.N
         own = draws.noise_own
         x_own = x if np.ndim(own) == 0 and own == 0.0 else (hist[0] + own) * self.invp_flat
         u = np.zeros(N)
-        for g in groups:
+        for g in self.groups(draws):
             y_nb, y_own = self.measured(g, hist, x_own)
             u += protocol.local_voting_all(alpha, g.b, y_nb, y_own, g.dst, N, g.open)
         return u
 
-    def _control_fast(self, groups: list[_Group], draws: _Draws, hist: np.ndarray,
-                      x: np.ndarray, alpha: float) -> np.ndarray:
+    def _sum_fixed(self, w: np.ndarray) -> np.ndarray:
+        """Per-agent sums over the fixed links of a per-link array (R * Ef,)."""
+        if self.slots == 1:
+            return w
+        if self.slots:
+            w3 = w.reshape(self.R, self.slots, self.n)
+            out = np.add(w3[:, 0], w3[:, 1])
+            for k in range(2, self.slots):
+                out += w3[:, k]
+            return out.reshape(-1)
+        return np.bincount(self.dst_fixed, weights=w, minlength=self.N)
+
+    def _control_fast(self, draws: _Draws, hist: np.ndarray, x: np.ndarray,
+                      alpha: float) -> np.ndarray:
         """``control`` with the sum distributed: u_i = alpha (T_i - S1_i y_own_i) + noise.
 
         T_i = sum_e b_e y_nb_e and S1_i = sum_e b_e over i's open in-links; the same
@@ -411,38 +509,63 @@ class _Network:
         with fewer passes over the links. The noise part, sum_e b_e w_e / p_j - S1_i w_ii /
         p_i, is one centred normal per agent of variance sigma_nb^2 S2_i + sigma_own^2
         S1_i^2 / p_i^2 with S2_i = sum_e (b_e / p_j)^2: exact in law.
+
+        The fixed links are summed per agent by a reshape when the in-degrees are equal
+        (slot order, see ``__init__``); the extra links' two directions are one scatter
+        per sum over the (2M,) targets ``[a..., b...]``.
         """
         N = self.N
         flat = hist.reshape(-1)
         noisy = draws.noise_agent is not None
-        total = np.zeros(N)
-        s1 = s2 = None
-        for k, g in enumerate(groups):
-            if g.delay is None:
-                q = hist[0][g.src]
-            else:
-                index = np.multiply(g.delay, N, dtype=np.int64)
-                index += g.src
-                q = flat[index]
-            if k == 0:
-                c, b = self.c_fixed, self.b_fixed
-            else:
-                c, b = g.b * g.invp_src, g.b
-            if g.open is not None:
-                c = c * g.open
-                b = b * g.open
-            q *= c
-            total += np.bincount(g.dst, weights=q, minlength=N)
-            if k == 0 and g.open is None:
-                a1 = self.s1_fixed
-                a2 = self.s2_fixed if noisy else None
-            else:
-                a1 = np.bincount(g.dst, weights=b, minlength=N)
-                a2 = np.bincount(g.dst, weights=c * c, minlength=N) if noisy else None
-            s1 = a1.copy() if s1 is None else s1 + a1
+        # fixed links
+        if draws.delay_fixed is None:
+            qf = hist[0][self.src_fixed]
+        else:
+            index = np.multiply(draws.delay_fixed, N, dtype=np.int64)
+            index += self.src_fixed
+            qf = flat[index]
+        open_f = draws.open_fixed
+        if open_f is None:
+            qf *= self.c_fixed
+            total = self._sum_fixed(qf)
+            s1 = self.s1_fixed.copy()
+            s2 = self.s2_fixed.copy() if noisy else None
+        else:
+            cf = self.c_fixed * open_f
+            qf *= cf
+            total = self._sum_fixed(qf)
+            s1 = self._sum_fixed(self.b_fixed * open_f)
             if noisy:
-                s2 = a2.copy() if s2 is None else s2 + a2
-        total -= s1 * x
+                cf *= cf
+                s2 = self._sum_fixed(cf)
+        # extra links: link e runs src2[e] -> dst2[e], dst2 = [a, b], src2 = [b, a]
+        if draws.pair_a is not None:
+            M = len(draws.pair_a)
+            dst2, src2 = draws.pair_ab[:2 * M], draws.pair_ab[M:]
+            psrc = self.p_flat[src2]
+            if self.rule == 'harmonic':  # b = 2 p_j / (p_i + p_j), c = b / p_j symmetric
+                c = psrc[:M] + psrc[M:]
+                np.divide(2.0, c, out=c)
+                cw = np.concatenate((c, c))
+                bw = cw * psrc
+            else:
+                pdst = psrc.reshape(2, M)[::-1].reshape(-1)
+                bw = protocol.edge_weights(self.rule, psrc, pdst)
+                cw = bw / psrc
+            if draws.delay_extra is None:
+                qx = hist[0][src2]
+            else:
+                index = np.multiply(draws.delay_extra, N, dtype=np.int64)
+                index += src2
+                qx = flat[index]
+            qx *= cw
+            total += np.bincount(dst2, weights=qx, minlength=N)
+            s1 += np.bincount(dst2, weights=bw, minlength=N)
+            if noisy:
+                cw *= cw
+                s2 += np.bincount(dst2, weights=cw, minlength=N)
+        x1 = s1 * x
+        total -= x1
         if noisy:
             s1 *= self.invp_flat
             s1 *= s1
@@ -739,6 +862,30 @@ def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribu
                'replica_blocks': len(parts)})
 
 
+_MALLOC_TUNED = False
+
+
+def _tune_malloc() -> None:
+    """Keep the fluid loop's per-tick arrays (0.1-1 MB) off fresh pages (glibc only).
+
+    glibc serves blocks >= 128 KiB by mmap and trims the heap top above 2x the largest
+    freed block, so every tick's temporaries page-fault anew (about half the fluid wall
+    time). Heap blocks up to 4 MiB and a 128 MiB trim threshold cure that; it holds for the
+    process (at most 128 MiB of freed heap kept). A no-op where mallopt is missing.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED or not sys.platform.startswith('linux'):
+        return
+    _MALLOC_TUNED = True
+    try:
+        import ctypes
+        libc = ctypes.CDLL('libc.so.6')
+        libc.mallopt(-1, 128 << 20)  # M_TRIM_THRESHOLD
+        libc.mallopt(-3, 4 << 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
 def _fluid_block_task(task: dict[str, Any]) -> dict[str, Any]:
     return _fluid_block(**task)
 
@@ -748,6 +895,7 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
                  ref: np.ndarray | None, record_dtype: type = np.float32,
                  tick_done=None) -> dict[str, Any]:
     """One block of R fluid replicas for all ticks (flat state, index r * n + i)."""
+    _tune_malloc()
     n, R = scenario.n, replicas
     net = _Network(scenario, R, noise_sampling=noise_sampling)
     rng = _block_rng(scenario, block)
@@ -781,7 +929,7 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
             d = x2 - ref[t][None, :]
             mse_sum[t] = float(np.einsum('ij,ij->', d, d))
         if t >= last_arrival and np.any(makespan < 0):
-            empty = (makespan < 0) & ~np.any(q2 > 0, axis=1)
+            empty = (makespan < 0) & (q2.max(axis=1) <= 0)
             makespan[empty] = t
         return k
 
@@ -793,7 +941,7 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
             x = q * net.invp_flat
         if redistribution:
             draws = net.draw(rng)
-            u = net.control(net.groups(draws), draws, hist, x, float(step.at(t)))
+            u = net.control(draws, hist, x, float(step.at(t)))
             du = net.p_flat * u
             created += du.reshape(R, n).sum(axis=1)
             q = q + du
