@@ -27,10 +27,16 @@ setup(
         'console_scripts': [
             # ROS 2 node executables (ros2 run lb_consensus <name>)
             'load_agent = lb_consensus.nodes.load_agent:main',
+            'topology_manager = lb_consensus.nodes.topology_manager:main',
+            'job_source = lb_consensus.nodes.job_source:main',
+            'bag_recorder = lb_consensus.nodes.bag_recorder:main',
+            'agent_host = lb_consensus.nodes.agent_host:main',
             # command-line tools
             'lb-demo-exchange = lb_consensus.demo_exchange:main',
             'lb-theory = lb_consensus.theory_cli:main',
             'lb-sim = lb_consensus.sim_cli:main',
+            'lb-launch = lb_consensus.launch:main',
+            'lb-paper = lb_consensus.paper:main',
         ],
     },
 )

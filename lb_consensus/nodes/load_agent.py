@@ -20,41 +20,28 @@ alpha and weights describe a one-agent view (links always open, no noise or dela
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from typing import Any
 
-from builtin_interfaces.msg import Time
 from lb_consensus_msgs.msg import (ArrivalAck, Job, JobArrivals, JobsCompleted, JobTransfer,
                                    LinkDelay, LoadStamped, RunControl, TopologyUpdate,
                                    TransferAck, TransferRequest)
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus import sim
 from lb_consensus.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
+from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
+    run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
 from lb_consensus.scenario import load_scenario, parse_scenario, Scenario, ScenarioError
 from lb_consensus import topics
 
 __all__ = ['LoadAgent', 'ParameterError', 'main', 'jobs_from_msg', 'jobs_to_msg']
 
-
-class ParameterError(ValueError):
-    """A node parameter has a value the node cannot run with."""
-
-
-def stamp_to_ns(stamp: Time) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
-def ns_to_stamp(ns: int) -> Time:
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
 def jobs_to_msg(jobs) -> list[Job]:
@@ -114,9 +101,7 @@ class LoadAgent(Node):
 
         self.tick = 0
         self.done = False
-        self.start_ns: int | None = None
-        self._next_phase = 0
-        self.missed_phases = 0
+        self.clock: RunClock | None = None
         self.received: dict[int, int] = {j: 0 for j in cfg.in_links}
         self.latency_ms: dict[int, list[float]] = {j: [] for j in cfg.in_links}
         self._last_heard: dict[int, LoadStamped] = {}
@@ -155,24 +140,8 @@ class LoadAgent(Node):
 
     # -- parameters -------------------------------------------------------------------------
 
-    def _param(self, name: str, default, text: str, kind: type, *, minimum: int | None = None,
-               positive: bool = False):
-        value = self.declare_parameter(
-            name, default, ParameterDescriptor(description=text,
-                                               dynamic_typing=kind is float)).value
-        if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                    not math.isfinite(value) or (value <= 0 if positive else value < 0):
-                rng = '> 0' if positive else '>= 0'
-                raise ParameterError(f'parameter {name}: {value!r} is not a finite number '
-                                     f'{rng}')
-            return float(value)
-        if kind is int and (isinstance(value, bool) or not isinstance(value, int) or
-                            (minimum is not None and value < minimum)):
-            raise ParameterError(f'parameter {name}: {value!r} is not an integer >= {minimum}')
-        if kind in (str, bool) and not isinstance(value, kind):
-            raise ParameterError(f'parameter {name}: {value!r} is not a {kind.__name__}')
-        return value
+    def _param(self, name: str, default, text: str, kind: type, **checks):
+        return declare(self, name, default, text, kind, **checks)
 
     def _scenario_from_parameters(self) -> Scenario:
         self.declare_parameter('neighbors', Parameter.Type.INTEGER_ARRAY, ParameterDescriptor(
@@ -253,12 +222,12 @@ class LoadAgent(Node):
                 self.destroy_subscription(self._load_subs.pop(j))
 
     def _on_control(self, msg: RunControl) -> None:
-        if not self.wait_for_start or self.start_ns is not None:
+        if not self.wait_for_start or self.clock is not None:
             return
         self.tick_period = float(msg.tick_period) or self.tick_period
         if msg.ticks:
             self.max_ticks = int(msg.ticks)
-        self.start_ns = stamp_to_ns(msg.start_time)
+        self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period, 2)
         self._timer.cancel()
         self._timer = self.create_timer(self.tick_period / 2, self._on_timer)
 
@@ -302,23 +271,18 @@ class LoadAgent(Node):
         if self.done:
             return
         now = self.get_clock().now().nanoseconds
-        if self.start_ns is None:
+        if self.clock is None:
             if self.wait_for_start:
                 return
             waited = (time.monotonic_ns() - self._created_ns) / 1e9
             if not self._neighbours_discovered() and waited < self.discovery_timeout:
                 return
-            self.start_ns = now
-        half = self.tick_period / 2 * 1e9
-        due = int((now - self.start_ns) // half)
-        if due < self._next_phase:
-            return
-        if due > self._next_phase + 1:
-            self.missed_phases += due - self._next_phase - 1
-        # run every phase up to now (late timers catch up, in order)
-        while self._next_phase <= due and not self.done:
-            phase = self._next_phase
-            self._next_phase += 1
+            self.clock = RunClock(now, self.tick_period, 2)
+        # phase 2t: publish the state of tick t; phase 2t + 1: the step of tick t. Late
+        # timer callbacks run every phase that came due, in order.
+        for phase in self.clock.due(now):
+            if self.done:
+                break
             if phase % 2 == 0:
                 self._publish_state(phase // 2)
             else:
@@ -396,37 +360,20 @@ class LoadAgent(Node):
                 'latency_ms_p50': lat[len(lat) // 2] if lat else None,
                 'latency_ms_max': lat[-1] if lat else None,
             }
-        return {'agent': self.agent_id, 'ticks_published': self.tick + 1 if self.start_ns
+        return {'agent': self.agent_id, 'ticks_published': self.tick + 1 if self.clock
                 else 0, 'queue': self.core.queue_length, 'mode': self.mode,
-                'missed_phases': self.missed_phases, 'counters': self.core.counters,
+                'late_phases': self.clock.missed if self.clock else 0,
+                'counters': self.core.counters,
                 'pending_jobs': len(self.core.pending_jobs()), 'heard': heard}
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = LoadAgent()
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.05)
-        # a grace period: neighbours still hear the last tick, pending acks come back
-        grace_end = time.monotonic() + 3 * node.tick_period + 0.5
-        while rclpy.ok() and time.monotonic() < grace_end:
-            rclpy.spin_once(node, timeout_sec=0.05)
+    def at_exit(node: LoadAgent) -> None:
         if node.print_summary:
             print(json.dumps(node.summary()), flush=True)
-        return 0
-    except ParameterError as err:
-        print(f'load_agent: {err}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        if node is not None and node.print_summary:
-            print(json.dumps(node.summary()), flush=True)
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # after the last tick, a grace period: neighbours still hear it, pending acks come back
+    return run_node('load_agent', LoadAgent, done=lambda n: n.done,
+                    grace_s=lambda n: 3 * n.tick_period + 0.5, at_exit=at_exit, args=args)
 
 
 if __name__ == '__main__':

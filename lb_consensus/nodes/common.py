@@ -1,0 +1,103 @@
+"""What the lb_consensus nodes share: the start-up parameters, the run clock, main()."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any, Callable
+
+from builtin_interfaces.msg import Time
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rcl_interfaces.msg import ParameterDescriptor
+
+__all__ = ['ParameterError', 'declare', 'stamp_to_ns', 'ns_to_stamp', 'RunClock', 'run_node']
+
+
+class ParameterError(ValueError):
+    """A node parameter has a value the node cannot run with."""
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def declare(node: Node, name: str, default, text: str, kind: type, *,
+            minimum: int | None = None, positive: bool = False):
+    """Declare a parameter with a typed default and a description, read and check it once."""
+    value = node.declare_parameter(
+        name, default, ParameterDescriptor(description=text,
+                                           dynamic_typing=kind is float)).value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                not math.isfinite(value) or (value <= 0 if positive else value < 0):
+            rng = '> 0' if positive else '>= 0'
+            raise ParameterError(f'parameter {name}: {value!r} is not a finite number {rng}')
+        return float(value)
+    if kind is int and (isinstance(value, bool) or not isinstance(value, int) or
+                        (minimum is not None and value < minimum)):
+        raise ParameterError(f'parameter {name}: {value!r} is not an integer >= {minimum}')
+    if kind in (str, bool) and not isinstance(value, kind):
+        raise ParameterError(f'parameter {name}: {value!r} is not a {kind.__name__}')
+    return value
+
+
+class RunClock:
+    """Phases of a run: phase k is due at start + k * period / phases_per_tick (wall clock).
+
+    ``due(now)`` returns the phases that became due since the last call, in order, so a late
+    timer callback catches up instead of skipping; ``missed`` counts phases run late.
+    """
+
+    def __init__(self, start_ns: int, period_s: float, phases_per_tick: int = 2,
+                 offset_phases: float = 0.0) -> None:
+        self.start_ns = start_ns
+        self.step_ns = period_s * 1e9 / phases_per_tick
+        self.offset = offset_phases
+        self.next = 0
+        self.missed = 0
+
+    def due(self, now_ns: int) -> range:
+        k = int((now_ns - self.start_ns) / self.step_ns - self.offset + 1e-9)
+        if k < self.next:
+            return range(0)
+        if k > self.next:
+            self.missed += k - self.next
+        first, self.next = self.next, k + 1
+        return range(first, k + 1)
+
+
+def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], bool] = None,
+             grace_s: Callable[[Node], float] = lambda node: 0.0,
+             at_exit: Callable[[Node], Any] = None, args=None) -> int:
+    """The Jazzy main(): init, build, spin until done (or Ctrl-C), grace period, shut down.
+
+    A ParameterError while building is one line on stderr and exit code 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = build()
+        while rclpy.ok() and not (done and done(node)):
+            rclpy.spin_once(node, timeout_sec=0.05)
+        end = time.monotonic() + grace_s(node)
+        while rclpy.ok() and time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        return 0
+    except ParameterError as err:
+        print(f'{name}: {err}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            if at_exit:
+                at_exit(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
