@@ -360,7 +360,12 @@ class LoadAgent(Node):
                 'latency_ms_p50': lat[len(lat) // 2] if lat else None,
                 'latency_ms_max': lat[-1] if lat else None,
             }
-        return {'agent': self.agent_id, 'ticks_published': self.tick + 1 if self.clock
+        every = np.sort(np.concatenate([np.asarray(v, float) for v in self.latency_ms.values()]
+                                       or [np.zeros(0)]))
+        latency = ({'count': int(every.size), 'p50': float(np.percentile(every, 50)),
+                    'p99': float(np.percentile(every, 99)), 'max': float(every[-1])}
+                   if every.size else {'count': 0})
+        return {'agent': self.agent_id, 'latency_ms': latency, 'ticks_published': self.tick + 1 if self.clock
                 else 0, 'queue': self.core.queue_length, 'mode': self.mode,
                 'late_phases': self.clock.missed if self.clock else 0,
                 'counters': self.core.counters,
