@@ -13,27 +13,18 @@ import argparse
 import json
 import os
 from pathlib import Path
-import shutil
 import subprocess
 import sys
 import time
 
+from lb_consensus.launch import executable, LaunchError
+
 __all__ = ['main', 'agent_command']
+
 
 # The paper's six-node case (Sec. IV-D): initial queues and productivities.
 PAPER_Q0 = [5000.0, 3500.0, 2300.0, 3150.0, 7400.0, 1100.0]
 PAPER_P = [2.0, 0.75, 1.2, 1.7, 3.5, 2.1]
-
-
-def executable(name: str) -> str:
-    """The venv's console script ``name`` (next to this interpreter), else one on PATH."""
-    here = Path(sys.executable).parent / name
-    if here.exists():
-        return str(here)
-    found = shutil.which(name)
-    if found is None:
-        raise SystemExit(f'lb-demo-exchange: executable {name!r} not found; run `make setup`')
-    return found
 
 
 def agent_command(agent_id: int, neighbors: list[int], *, productivity: float,
@@ -68,6 +59,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--out', type=Path, default=Path('runs/demo'),
                         help='where exchange.json goes (default runs/demo)')
     args = parser.parse_args(argv)
+    try:
+        return _run(args, parser)
+    except LaunchError as err:
+        print(f'lb-demo-exchange: {err}', file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.agents < 2:
         parser.error('--agents: need at least 2 agents to exchange anything')
 

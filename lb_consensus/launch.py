@@ -26,7 +26,7 @@ import time
 
 from lb_consensus.scenario import load_scenario, Scenario, ScenarioError
 
-__all__ = ['main', 'Plan', 'plan']
+__all__ = ['main', 'Plan', 'plan', 'executable']
 
 DISCOVERY_MARGIN_S = 0.5  # tick 0 this long after everyone is discovered
 
@@ -35,7 +35,8 @@ class LaunchError(RuntimeError):
     """The run could not be started (one line for the user)."""
 
 
-def _exe(name: str) -> str:
+def executable(name: str) -> str:
+    """The venv's console script ``name`` (next to this interpreter), else one on PATH."""
     here = Path(sys.executable).parent / name
     if here.exists():
         return str(here)
@@ -67,17 +68,17 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     n = scenario.n
     if per_process <= 1:
         for i in range(n):
-            p.add(f'agent_{i}', [_exe('load_agent'), '--ros-args', '-r',
+            p.add(f'agent_{i}', [executable('load_agent'), '--ros-args', '-r',
                                  f'__node:=load_agent_{i}', '-p', f'agent_id:={i}', *agent])
     else:
         for lo in range(0, n, per_process):
             hi = min(lo + per_process, n) - 1
-            p.add(f'agents_{lo}-{hi}', [_exe('agent_host'), '--agents', f'{lo}-{hi}',
+            p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
                                         '--executor', 'events', '--ros-args', *agent])
-    p.add('topology_manager', [_exe('topology_manager'), '--ros-args', *common])
-    p.add('job_source', [_exe('job_source'), '--ros-args', *common])
+    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *common])
+    p.add('job_source', [executable('job_source'), '--ros-args', *common])
     if bag is not None:
-        p.add('bag_recorder', [_exe('bag_recorder'), '--ros-args', '-p', f'bag:={bag}'])
+        p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', '-p', f'bag:={bag}'])
     return p
 
 

@@ -13,7 +13,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor
 
-__all__ = ['ParameterError', 'declare', 'stamp_to_ns', 'ns_to_stamp', 'RunClock', 'run_node']
+__all__ = ['ParameterError', 'declare', 'declare_scenario', 'stamp_to_ns', 'ns_to_stamp',
+           'RunClock', 'run_node']
 
 
 class ParameterError(ValueError):
@@ -48,6 +49,21 @@ def declare(node: Node, name: str, default, text: str, kind: type, *,
     return value
 
 
+def declare_scenario(node: Node, *, required: bool = True):
+    """The ``scenario`` parameter (a YAML path), loaded and validated; None if empty."""
+    from lb_consensus.scenario import load_scenario, ScenarioError
+
+    path = declare(node, 'scenario', '', 'scenario YAML file', str)
+    if not path:
+        if required:
+            raise ParameterError('parameter scenario: missing; give the scenario YAML file')
+        return None
+    try:
+        return load_scenario(path)
+    except ScenarioError as err:
+        raise ParameterError(str(err)) from None
+
+
 class RunClock:
     """Phases of a run: phase k is due at start + k * period / phases_per_tick (wall clock).
 
@@ -62,6 +78,12 @@ class RunClock:
         self.offset = offset_phases
         self.next = 0
         self.missed = 0
+
+    @classmethod
+    def from_control(cls, msg, phases_per_tick: int = 1, offset_phases: float = 0.0):
+        """The clock a RunControl message fixes (start time and tick period)."""
+        return cls(stamp_to_ns(msg.start_time), float(msg.tick_period), phases_per_tick,
+                   offset_phases)
 
     def due(self, now_ns: int) -> range:
         k = int((now_ns - self.start_ns) / self.step_ns - self.offset + 1e-9)

@@ -19,10 +19,9 @@ import numpy as np
 from rclpy.node import Node
 
 from lb_consensus import sim, topics
-from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
-    run_node, stamp_to_ns
+from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, RunClock, \
+    run_node
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
-from lb_consensus.scenario import load_scenario, ScenarioError
 
 __all__ = ['JobSource', 'main']
 
@@ -33,16 +32,10 @@ class JobSource(Node):
     def __init__(self, **kwargs: Any) -> None:
         kwargs.setdefault('node_name', 'job_source')
         super().__init__(**kwargs)
-        path = declare(self, 'scenario', '', 'scenario YAML file', str)
         self.retry_ticks = declare(self, 'retry_ticks', 3, 'ticks before a batch is resent',
                                    int, minimum=1)
         self.print_summary = declare(self, 'summary', False, 'print a JSON summary', bool)
-        if not path:
-            raise ParameterError('parameter scenario: missing; give the scenario YAML file')
-        try:
-            self.scenario = load_scenario(path)
-        except ScenarioError as err:
-            raise ParameterError(str(err)) from None
+        self.scenario = declare_scenario(self)
         self.jobs = sim.generate_jobs(self.scenario)
         self.id_offset = sim.initial_jobs(self.scenario).count
         self.clock: RunClock | None = None
@@ -71,8 +64,7 @@ class JobSource(Node):
         if self.clock is not None:
             return
         self.ticks = int(msg.ticks)
-        self.clock = RunClock(stamp_to_ns(msg.start_time), float(msg.tick_period), 1,
-                              offset_phases=-0.25)
+        self.clock = RunClock.from_control(msg, offset_phases=-0.25)
         self.create_timer(float(msg.tick_period) / 4, self._on_timer)
 
     def _on_ack(self, msg: ArrivalAck) -> None:

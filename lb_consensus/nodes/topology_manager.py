@@ -15,10 +15,9 @@ from typing import Any
 from lb_consensus_msgs.msg import RunControl, TopologyUpdate
 from rclpy.node import Node
 
-from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
-    run_node, stamp_to_ns
+from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, RunClock, \
+    run_node
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
-from lb_consensus.scenario import load_scenario, ScenarioError
 from lb_consensus.topology import draw_links
 from lb_consensus import topics
 
@@ -33,14 +32,8 @@ class TopologyManager(Node):
     def __init__(self, **kwargs: Any) -> None:
         kwargs.setdefault('node_name', 'topology_manager')
         super().__init__(**kwargs)
-        path = declare(self, 'scenario', '', 'scenario YAML file', str)
         self.print_summary = declare(self, 'summary', False, 'print a JSON summary', bool)
-        if not path:
-            raise ParameterError('parameter scenario: missing; give the scenario YAML file')
-        try:
-            self.scenario = load_scenario(path)
-        except ScenarioError as err:
-            raise ParameterError(str(err)) from None
+        self.scenario = declare_scenario(self)
         self.rng = self.scenario.rng(TOPOLOGY_STREAM)
         self.clock: RunClock | None = None
         self.ticks = 0
@@ -56,8 +49,7 @@ class TopologyManager(Node):
         if self.clock is not None:
             return
         self.ticks = int(msg.ticks)
-        self.clock = RunClock(stamp_to_ns(msg.start_time), float(msg.tick_period), 1,
-                              offset_phases=-0.25)
+        self.clock = RunClock.from_control(msg, offset_phases=-0.25)
         self._timer = self.create_timer(float(msg.tick_period) / 4, self._on_timer)
 
     def _on_timer(self) -> None:
