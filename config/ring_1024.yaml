@@ -6,7 +6,8 @@
 # Our readings where the paper is not explicit:
 # - Inter-arrival times: the paper says exponential with d_in = 1/3000 and also that the
 #   10^6 jobs arrive within ticks 1..2000. Both hold only if d_in is in other time units;
-#   we keep the count and the window: mean gap 2000 / 10^6 = 0.002 ticks (500 jobs/tick).
+#   we keep the count and the window: mean gap 0.00199 ticks (about 500 jobs/tick), a
+#   little under 2000 / 10^6 so that all 10^6 jobs arrive before tick 2000 ends.
 # - Productivities are not given; "some nodes start to slow down" implies they differ.
 #   We draw p_i uniform in [0.5, 1.5] from the seed (mean capacity 1024 work units/tick,
 #   about twice the arrival rate; the slowest agents are near saturation without
@@ -37,5 +38,6 @@ arrivals:
   kind: stream
   count: 1000000
   window: [1, 2000]
+  mean_interarrival: 0.00199
   targets: uniform
   complexity: {kind: exponential, mean: 1.0}

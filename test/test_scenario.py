@@ -39,7 +39,7 @@ def test_ring_1024_reads_the_papers_experiment():
     s = load_scenario(REPO / 'config' / 'ring_1024.yaml')
     assert s.n == 1024 and s.links.kind == 'ring_random' and s.links.extra_links == 1024
     assert s.arrivals.count == 10**6 and s.arrivals.window == (1, 2000)
-    assert s.arrivals.mean_interarrival == pytest.approx(0.002)
+    assert s.arrivals.mean_interarrival == pytest.approx(0.00199)
     p = np.asarray(s.agents.productivity)
     assert p.min() >= 0.5 and p.max() <= 1.5 and abs(p.mean() - 1.0) < 0.05
     # drawn from the seed: the same file gives the same productivities
