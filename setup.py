@@ -16,7 +16,8 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
-    install_requires=['setuptools', 'numpy', 'pyyaml'],
+    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'rosbags', 'ruamel.yaml',
+                      'matplotlib'],
     extras_require={'test': ['pytest', 'hypothesis']},
     zip_safe=True,
     maintainer='lb_consensus developers',
@@ -37,6 +38,7 @@ setup(
             'lb-sim = lb_consensus.sim_cli:main',
             'lb-launch = lb_consensus.launch:main',
             'lb-paper = lb_consensus.paper:main',
+            'lb-bag = lb_consensus.bags:main',
         ],
     },
 )

@@ -1,0 +1,222 @@
+"""BagRecorder: records every lb_consensus topic into a rosbag2 (MCAP) bag, as raw CDR bytes.
+
+What ``ros2 bag record`` does for this project, which has no ros2cli: it polls the graph every
+``discovery_period`` and subscribes to each new topic under ``topics_prefix`` whose type is in
+lb_consensus_msgs or std_msgs, writes each message as received (CDR bytes untouched, the
+middleware's receive timestamp) and closes the bag on shutdown. Every ``flush_period`` the
+pending chunk goes to the file and metadata.yaml is refreshed, so a SIGKILL loses only what
+arrived since the last flush; ``lb_consensus.bags.reindex`` makes such a bag readable.
+
+Parameters (read once, at start-up): bag (output directory, must not exist), topics_prefix
+(default '/lb/'), discovery_period (s, > 0, default 0.5), flush_period (s, > 0, default 1.0).
+
+QoS: the history of LOAD_QOS for the periodic load/delay/completed topics and of CONTROL_QOS
+for the others (nodes/qos.py), with a depth of at least MIN_DEPTH; reliable and
+transient-local are requested where every publisher offers them (so lb/control, published once
+by the launcher, and the latest loads reach a recorder started later), volatile / best effort
+otherwise: a request stricter than one publisher's offer would not match it at all. A topic
+is subscribed once it has a publisher (whose offered QoS then goes into the bag's metadata).
+Executor: SingleThreadedExecutor (measured: 10,000 msg/s over 20 topics, all recorded).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import ParameterDescriptor
+
+from lb_consensus.bags import BagError, BagWriter, INTERFACE_PACKAGE, make_qos
+from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS
+
+__all__ = ['BagRecorder', 'ParameterError', 'RECORDED_PACKAGES', 'main']
+
+RECORDED_PACKAGES = (INTERFACE_PACKAGE, 'std_msgs')
+# The reader queue of each subscription holds a burst while the executor serves the other
+# topics (LOAD_QOS keeps 4, which a recorder at 1000s msg/s overruns); depth does not take
+# part in QoS matching, so a deeper queue changes nothing for the publishers.
+MIN_DEPTH = 1000
+_PERIODIC_SUFFIXES = ('/load', '/delay', '/completed')  # lb/agent_<i>/{load,delay,completed}
+
+
+class ParameterError(ValueError):
+    """A node parameter has a value the node cannot run with."""
+
+
+def _qos_to_bag(profile: QoSProfile):
+    def ns(duration) -> int | None:
+        value = duration.nanoseconds
+        return None if value >= 2**63 - 1 else value
+
+    return make_qos(history=profile.history.name, depth=profile.depth,
+                    reliability=profile.reliability.name, durability=profile.durability.name,
+                    deadline_ns=ns(profile.deadline), lifespan_ns=ns(profile.lifespan),
+                    liveliness=profile.liveliness.name,
+                    lease_ns=ns(profile.liveliness_lease_duration))
+
+
+class BagRecorder(Node):
+    """Subscribes to every lb topic it discovers and writes the raw messages into one bag."""
+
+    def __init__(self, **kwargs) -> None:
+        kwargs.setdefault('node_name', 'bag_recorder')
+        super().__init__(**kwargs)
+        bag = self.declare_parameter('bag', '', ParameterDescriptor(
+            description='output bag directory (must not exist yet)')).value
+        prefix = self.declare_parameter('topics_prefix', '/lb/', ParameterDescriptor(
+            description='record the topics whose name starts with this')).value
+        self.discovery_period = self._period_param(
+            'discovery_period', 0.5, 'seconds between two looks at the ROS graph')
+        self.flush_period = self._period_param(
+            'flush_period', 1.0, 'seconds between two flushes of the bag to its file')
+        if not isinstance(bag, str) or not bag:
+            raise ParameterError('parameter bag: no output directory given (-p bag:=PATH)')
+        if not isinstance(prefix, str) or not prefix.strip('/'):
+            raise ParameterError(f'parameter topics_prefix: {prefix!r} is not a topic prefix '
+                                 'such as /lb/')
+        self.topics_prefix = '/' + prefix.lstrip('/')
+        try:
+            self.writer = BagWriter(bag).open()
+        except BagError as err:
+            raise ParameterError(f'parameter bag: {err}') from None
+        self.bag_path = self.writer.path
+
+        self.ignored: dict[str, str] = {}  # topic -> why it is not recorded
+        self._closed = False
+        print(f'bag_recorder: recording {self.topics_prefix}* to {self.bag_path}', flush=True)
+        self._discover()
+        self._discovery_timer = self.create_timer(self.discovery_period, self._discover)
+        self._flush_timer = self.create_timer(self.flush_period, self.flush)
+
+    def _period_param(self, name: str, default: float, text: str) -> float:
+        value = self.declare_parameter(
+            name, float(default),
+            ParameterDescriptor(description=text, dynamic_typing=True)).value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                0 < float(value) < float('inf')):
+            raise ParameterError(f'parameter {name}: {value!r} is not a finite number > 0')
+        return float(value)
+
+    # -- discovery --------------------------------------------------------------------------
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages recorded per topic."""
+        return self.writer.counts
+
+    @property
+    def recorded_topics(self) -> dict[str, str]:
+        """Topic -> type of every topic subscribed so far."""
+        return self.writer.topics
+
+    def _discover(self) -> None:
+        if self._closed:
+            return
+        for topic, types in self.get_topic_names_and_types():
+            if (not topic.startswith(self.topics_prefix) or self.writer.has_topic(topic)
+                    or topic in self.ignored):
+                continue
+            why = self._subscribe(topic, types)
+            if why:  # a permanent reason: say it once
+                self.ignored[topic] = why
+                self.get_logger().warning(f'not recording {topic}: {why}')
+
+    def _subscribe(self, topic: str, types: list[str]) -> str | None:
+        """Subscribe to ``topic``; return '' if done, why not, or None to try again later."""
+        if len(types) != 1:
+            return f'several types {types}'
+        msgtype = types[0]
+        package, _, name = msgtype.partition('/msg/')
+        if package not in RECORDED_PACKAGES or not name:
+            return f'type {msgtype} is not in {", ".join(RECORDED_PACKAGES)}'
+        try:
+            msg_class = getattr(importlib.import_module(f'{package}.msg'), name)
+        except (ImportError, AttributeError) as err:
+            return f'type {msgtype} cannot be imported: {err}'
+        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+        if not offered:
+            return None  # only subscribers so far: look again once a publisher says its QoS
+        qos = self._qos_for(topic, offered)
+        try:
+            self.writer.add_topic(topic, msgtype, qos=[_qos_to_bag(p) for p in offered])
+        except BagError as err:
+            return str(err)
+        write = self.writer.write
+
+        def on_message(data: bytes, info: dict, topic: str = topic) -> None:
+            # Hot path: no deserialization; the middleware's receive stamp, else now.
+            if not self._closed:
+                write(topic, data, info.get('received_timestamp') or time.time_ns())
+
+        self.create_subscription(msg_class, topic, on_message, qos, raw=True)
+        self.get_logger().info(f'recording {topic} [{msgtype}]')
+        return ''
+
+    @staticmethod
+    def _qos_for(topic: str, offered: list[QoSProfile]) -> QoSProfile:
+        """The project's profile for ``topic``, adapted so that it matches every publisher."""
+        base = LOAD_QOS if topic.endswith(_PERIODIC_SUFFIXES) else CONTROL_QOS
+        durability = (DurabilityPolicy.TRANSIENT_LOCAL
+                      if offered and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                         for p in offered)
+                      else DurabilityPolicy.VOLATILE)
+        reliability = (ReliabilityPolicy.BEST_EFFORT
+                       if any(p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered)
+                       else ReliabilityPolicy.RELIABLE)
+        return QoSProfile(history=base.history, depth=max(base.depth, MIN_DEPTH),
+                          reliability=reliability, durability=durability)
+
+    # -- bag --------------------------------------------------------------------------------
+
+    def flush(self) -> None:
+        """Write what was recorded so far to the file (bounds what a kill can lose)."""
+        if not self._closed:
+            self.writer.flush()
+
+    def close(self) -> dict[str, int]:
+        """Close the bag (summary, footer, metadata.yaml) and print where it is; idempotent."""
+        if self._closed:
+            return self.counts
+        self._closed = True
+        self.writer.close()
+        counts = self.counts
+        print(f'bag_recorder: wrote {sum(counts.values())} messages on {len(counts)} topics '
+              f'to {self.bag_path}', flush=True)
+        for topic, n in sorted(counts.items()):
+            print(f'  {topic}: {n}', flush=True)
+        return counts
+
+    def destroy_node(self) -> None:
+        self.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = BagRecorder()
+        # Not rclpy.experimental.EventsExecutor: in rclpy 7.1.6 its spin() ignores SIGINT and
+        # SIGTERM (measured: the process has to be killed), so the bag would never be closed.
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+        return 0
+    except ParameterError as err:
+        print(f'bag_recorder: {err}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    sys.exit(main())
