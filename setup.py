@@ -39,6 +39,7 @@ setup(
             'lb-launch = lb_consensus.launch:main',
             'lb-paper = lb_consensus.paper:main',
             'lb-bag = lb_consensus.bags:main',
+            'lb-analyze = lb_consensus.analysis_cli:main',
         ],
     },
 )
