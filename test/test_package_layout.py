@@ -14,7 +14,10 @@ import pytest
 
 from conftest import REPO
 
-NODE_EXECUTABLES = ['load_agent']
+NODE_EXECUTABLES = ['load_agent', 'topology_manager', 'job_source', 'bag_recorder',
+                    'agent_host']
+# runners that start ROS processes themselves (the launcher is a ROS node too)
+ROS_RUNNERS = {'launch.py'}
 
 
 def test_package_xml_is_format3_ament_python():
@@ -141,7 +144,8 @@ def test_pure_modules_do_not_import_rclpy():
     # Only lb_consensus.nodes may import rclpy: the core must run (and be tested) without ROS.
     offenders = []
     for path in (REPO / 'lb_consensus').rglob('*.py'):
-        if 'nodes' in path.relative_to(REPO / 'lb_consensus').parts:
+        rel = path.relative_to(REPO / 'lb_consensus')
+        if 'nodes' in rel.parts or rel.name in ROS_RUNNERS:
             continue
         if re.search(r'^\s*(import rclpy|from rclpy)', path.read_text(), re.M):
             offenders.append(str(path.relative_to(REPO)))
