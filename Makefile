@@ -15,7 +15,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 	scripts/build_msgs.py
 PKG_SOURCES := setup.py setup.cfg package.xml
 
-.PHONY: help setup test demo colcon-check clean lock bench-sim paper
+.PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros paper
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
@@ -23,6 +23,7 @@ help:
 	@echo 'make demo          set up if needed, then run the demo (output under runs/demo/)'
 	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
 	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
+	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
 	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
 	@echo 'make clean         remove $(VENV), build and run outputs'
 
@@ -66,6 +67,9 @@ colcon-check: setup
 
 bench-sim: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_sim.py --out runs/bench/sim.json
+
+bench-ros: setup
+	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_ros.py --out runs/bench/ros.json
 
 paper: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) -m lb_consensus.paper --out runs/paper
