@@ -264,6 +264,7 @@ class AgentCore:
             self.fluid_q = float(initial_queue if initial_queue is not None
                                  else sum(j.complexity for j in initial_jobs))
         self._in_index = {j: k for k, j in enumerate(cfg.in_links)}
+        self._in_set = set(cfg.in_links)
         self._fixed_open = {j for j, p in zip(cfg.in_links, cfg.in_probability) if p >= 1.0}
         self._out = set(cfg.out_links)
         self._heard: dict[int, deque[_Measurement]] = {j: deque(maxlen=cfg.max_delay + 4)
@@ -329,9 +330,14 @@ class AgentCore:
         self._heard[topic_agent].append(_Measurement(tick, queue, productivity, stamp_ns))
 
     def on_topology(self, tick: int, sources, targets) -> None:
-        """The links open in ``tick``: keep the in-links of this agent."""
-        opened = {int(s) for s, d in zip(sources, targets) if int(d) == self.id}
-        self._topology[tick] = opened & set(self._in_index)
+        """The links open in ``tick`` (all of them): keep the in-links of this agent."""
+        src = np.asarray(sources, dtype=np.int64)
+        dst = np.asarray(targets, dtype=np.int64)
+        self.on_open_links(tick, src[dst == self.id].tolist())
+
+    def on_open_links(self, tick: int, sources) -> None:
+        """The agents this agent hears over links open in ``tick``."""
+        self._topology[tick] = set(sources) & self._in_set
         for old in [t for t in self._topology if t < tick - 4]:
             del self._topology[old]
 

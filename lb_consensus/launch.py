@@ -194,7 +194,9 @@ def _run(args: argparse.Namespace) -> int:
             procs[name] = subprocess.Popen(cmd, stdout=outs[name], stderr=subprocess.STDOUT,
                                            start_new_session=True)
         agents = [k for k in procs if k.startswith('agent')]
-        expected = scenario.n + 2
+        # who reads lb/control: every agent, or the one host of each agent_host process
+        hosts = len([k for k in procs if k.startswith('agents_')])
+        expected = (hosts if hosts else scenario.n) + 2
         timeout = args.discovery_timeout or 20.0 + scenario.n / 20
         _wait_for_discovery(node, executor, scenario, recorder=bag is not None,
                             expected_control=expected, timeout=timeout, procs=procs)

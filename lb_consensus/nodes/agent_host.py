@@ -4,6 +4,11 @@ Usage: ``agent_host --agents 0,1,2 [--executor single|events] --ros-args -p scen
 (``--agents 0-63`` is a range). Every ``-p`` after ``--ros-args`` applies to all the agents;
 each gets its own ``agent_id`` and node name ``load_agent_<id>``. Runs until every agent has
 done its ticks, then prints one JSON summary line per agent when ``summary`` is set.
+
+What the agents share runs once per process: one timer (at half a tick) drives every
+agent's phases, and one subscription each to ``lb/topology`` (split by target once) and
+``lb/control`` is fanned out to them. The agents' nodes have no parameter services and no
+rosout publisher: discovery cost grows with the number of endpoints in the process.
 """
 
 from __future__ import annotations
@@ -17,8 +22,14 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
+from lb_consensus_msgs.msg import RunControl, TopologyUpdate
+import numpy as np
+from rclpy.node import Node
+
+from lb_consensus import topics
 from lb_consensus.nodes.common import ParameterError
 from lb_consensus.nodes.load_agent import LoadAgent
+from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
 
 __all__ = ['main', 'parse_agents']
 
@@ -34,6 +45,44 @@ def parse_agents(text: str) -> list[int]:
     if len(set(ids)) != len(ids):
         raise argparse.ArgumentTypeError(f'{text!r} names an agent twice')
     return ids
+
+
+class _Host(Node):
+    """The process's shared timer and its topology and control subscriptions."""
+
+    def __init__(self, agents: list[LoadAgent]) -> None:
+        super().__init__(f'agent_host_{agents[0].agent_id}', start_parameter_services=False)
+        self.agents = agents
+        self.by_id = {a.agent_id: a for a in agents}
+        self.create_subscription(TopologyUpdate, topics.TOPOLOGY_TOPIC, self._on_topology,
+                                 CONTROL_QOS)
+        self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
+                                 RUN_CONTROL_QOS)
+        self.timer = None
+        if not agents[0].wait_for_start:
+            self.timer = self.create_timer(agents[0].tick_period / 2, self._on_timer)
+
+    def _on_control(self, msg: RunControl) -> None:
+        for agent in self.agents:
+            agent.on_control(msg)
+        if self.timer is None:
+            self.timer = self.create_timer(self.agents[0].tick_period / 2, self._on_timer)
+
+    def _on_topology(self, msg: TopologyUpdate) -> None:
+        src = np.asarray(msg.source_agents, dtype=np.int64)
+        dst = np.asarray(msg.target_agents, dtype=np.int64)
+        order = np.argsort(dst, kind='stable')
+        dst, src = dst[order], src[order]
+        cuts = np.flatnonzero(np.diff(dst)) + 1
+        opened = {int(d[0]): s.tolist() for d, s in zip(np.split(dst, cuts),
+                                                         np.split(src, cuts)) if len(d)}
+        tick = int(msg.tick)
+        for agent in self.agents:
+            agent.on_open_links(tick, opened.get(agent.agent_id, []))
+
+    def _on_timer(self) -> None:
+        for agent in self.agents:
+            agent.on_timer()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,10 +102,13 @@ def main(argv: list[str] | None = None) -> int:
         else:
             executor = SingleThreadedExecutor()
         for i in args.agents:
-            node = LoadAgent(node_name=f'load_agent_{i}',
-                             parameter_overrides=[Parameter('agent_id', value=i)])
+            node = LoadAgent(shared=True, node_name=f'load_agent_{i}',
+                             parameter_overrides=[Parameter('agent_id', value=i)],
+                             start_parameter_services=False, enable_rosout=False)
             nodes.append(node)
             executor.add_node(node)
+        host = _Host(nodes)
+        executor.add_node(host)
         while rclpy.ok() and not all(n.done for n in nodes):
             executor.spin_once(timeout_sec=0.05)
         grace_end = time.monotonic() + 3 * nodes[0].tick_period + 0.5

@@ -19,6 +19,7 @@ alpha and weights describe a one-agent view (links always open, no noise or dela
 
 from __future__ import annotations
 
+from collections import deque
 import json
 import sys
 import time
@@ -61,12 +62,18 @@ def initial_records(scenario: Scenario, agent_id: int) -> list[JobRecord]:
     return [JobRecord(int(k), float(init.complexities[k]), 0, 0) for k in sel]
 
 
+LATENCY_SAMPLES = 2000  # newest stamp-to-receipt latencies kept per link
+
+
 class LoadAgent(Node):
     """One agent: publishes its load, hears its neighbours, runs the core's step per tick."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, *, shared: bool = False, **kwargs: Any) -> None:
+        """``shared``: an ``agent_host`` drives this agent (one timer and one topology and
+        control subscription per process, fanned out), so the node makes none of its own."""
         kwargs.setdefault('node_name', 'load_agent')
         super().__init__(**kwargs)
+        self.shared = shared
         self.agent_id = self._param('agent_id', 0, 'this agent\'s id', int, minimum=0)
         path = self._param('scenario', '', 'scenario YAML file (empty: the parameters below)',
                            str)
@@ -103,16 +110,20 @@ class LoadAgent(Node):
         self.done = False
         self.clock: RunClock | None = None
         self.received: dict[int, int] = {j: 0 for j in cfg.in_links}
-        self.latency_ms: dict[int, list[float]] = {j: [] for j in cfg.in_links}
+        # a bounded sample per link (the newest LATENCY_SAMPLES) for the summary
+        self.latency_ms: dict[int, deque] = {}
         self._last_heard: dict[int, LoadStamped] = {}
 
         i = self.agent_id
         self._pub_load = self.create_publisher(LoadStamped, topics.load_topic(i), LOAD_QOS)
-        self._pub_done = self.create_publisher(JobsCompleted, topics.completed_topic(i),
-                                               LOAD_QOS)
         self._pub_delay = self.create_publisher(LinkDelay, topics.delay_topic(i), LOAD_QOS)
-        self._pub_arrival_ack = self.create_publisher(ArrivalAck, topics.ARRIVAL_ACK_TOPIC,
-                                                      CONTROL_QOS)
+        jobs = cfg.mode == 'jobs'
+        arrivals = self.scenario.arrivals.kind != 'none'
+        # only the endpoints this run uses: discovery cost grows with their number
+        self._pub_done = self.create_publisher(JobsCompleted, topics.completed_topic(i),
+                                               LOAD_QOS) if jobs else None
+        self._pub_arrival_ack = self.create_publisher(
+            ArrivalAck, topics.ARRIVAL_ACK_TOPIC, CONTROL_QOS) if arrivals else None
         self._pubs: dict[tuple[type, str], Any] = {}
         self._load_subs: dict[int, Any] = {}
         if self.scenario.links.kind == 'ring_random':
@@ -123,20 +134,24 @@ class LoadAgent(Node):
             self._ring = set(cfg.in_links)
         for j in sorted(self._ring):
             self._subscribe_load(j)
-        self.create_subscription(JobTransfer, topics.transfer_topic(i), self._on_transfer,
-                                 CONTROL_QOS)
-        self.create_subscription(TransferAck, topics.transfer_ack_topic(i), self._on_ack,
-                                 CONTROL_QOS)
-        self.create_subscription(TransferRequest, topics.request_topic(i), self._on_request,
-                                 CONTROL_QOS)
-        self.create_subscription(JobArrivals, topics.arrivals_topic(i), self._on_arrivals,
-                                 CONTROL_QOS)
-        self.create_subscription(TopologyUpdate, topics.TOPOLOGY_TOPIC, self._on_topology,
-                                 CONTROL_QOS)
-        self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
-                                 RUN_CONTROL_QOS)
+        if jobs:
+            self.create_subscription(JobTransfer, topics.transfer_topic(i), self._on_transfer,
+                                     CONTROL_QOS)
+            self.create_subscription(TransferAck, topics.transfer_ack_topic(i), self._on_ack,
+                                     CONTROL_QOS)
+            self.create_subscription(TransferRequest, topics.request_topic(i),
+                                     self._on_request, CONTROL_QOS)
+        if arrivals:
+            self.create_subscription(JobArrivals, topics.arrivals_topic(i), self._on_arrivals,
+                                     CONTROL_QOS)
         self._created_ns = time.monotonic_ns()
-        self._timer = self.create_timer(self.tick_period / 2, self._on_timer)
+        self._timer = None
+        if not shared:
+            self.create_subscription(TopologyUpdate, topics.TOPOLOGY_TOPIC, self._on_topology,
+                                     CONTROL_QOS)
+            self.create_subscription(RunControl, topics.CONTROL_TOPIC, self.on_control,
+                                     RUN_CONTROL_QOS)
+            self._timer = self.create_timer(self.tick_period / 2, self.on_timer)
 
     # -- parameters -------------------------------------------------------------------------
 
@@ -204,32 +219,40 @@ class LoadAgent(Node):
             return
         now_ns = self.get_clock().now().nanoseconds
         self.received[j] = self.received.get(j, 0) + 1
-        self.latency_ms.setdefault(j, []).append(
-            (now_ns - stamp_to_ns(msg.header.stamp)) / 1e6)
+        lat = self.latency_ms.get(j)
+        if lat is None:
+            lat = self.latency_ms[j] = deque(maxlen=LATENCY_SAMPLES)
+        lat.append((now_ns - stamp_to_ns(msg.header.stamp)) / 1e6)
         self._last_heard[j] = msg
 
     def _on_topology(self, msg: TopologyUpdate) -> None:
-        self.core.on_topology(int(msg.tick), msg.source_agents, msg.target_agents)
+        src = np.asarray(msg.source_agents, dtype=np.int64)
+        dst = np.asarray(msg.target_agents, dtype=np.int64)
+        self.on_open_links(int(msg.tick), src[dst == self.agent_id].tolist())
+
+    def on_open_links(self, tick: int, sources: list[int]) -> None:
+        """The agents this agent hears in ``tick`` (from a TopologyUpdate)."""
+        self.core.on_open_links(tick, sources)
         if self.scenario.links.kind == 'ring_random':
             # random extra links: subscribe while open (transient local: the latest load
             # arrives at once), drop the subscription when the link closes
-            i = self.agent_id
-            opened = {int(s) for s, d in zip(msg.source_agents, msg.target_agents)
-                      if int(d) == i}
+            opened = set(sources)
             for j in opened - set(self._load_subs):
                 self._subscribe_load(j)
             for j in set(self._load_subs) - opened - self._ring:
                 self.destroy_subscription(self._load_subs.pop(j))
 
-    def _on_control(self, msg: RunControl) -> None:
+    def on_control(self, msg: RunControl) -> None:
+        """The launcher's RunControl: the start of tick 0, the period and the ticks."""
         if not self.wait_for_start or self.clock is not None:
             return
         self.tick_period = float(msg.tick_period) or self.tick_period
         if msg.ticks:
             self.max_ticks = int(msg.ticks)
         self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period, 2)
-        self._timer.cancel()
-        self._timer = self.create_timer(self.tick_period / 2, self._on_timer)
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = self.create_timer(self.tick_period / 2, self.on_timer)
 
     def _on_transfer(self, msg: JobTransfer) -> None:
         ack = self.core.on_transfer(int(msg.sender), int(msg.receiver), int(msg.transfer_id),
@@ -267,7 +290,8 @@ class LoadAgent(Node):
         return all(self.count_publishers(topics.load_topic(j)) > 0 for j in subs) and (
             self._pub_load.get_subscription_count() >= len(subs))
 
-    def _on_timer(self) -> None:
+    def on_timer(self) -> None:
+        """Run the tick phases that came due (the node's timer, or its host's)."""
         if self.done:
             return
         now = self.get_clock().now().nanoseconds
@@ -335,7 +359,7 @@ class LoadAgent(Node):
             msg = TransferRequest(requester=self.agent_id, giver=giver, tick=t, work=work)
             msg.header.stamp = now
             self._publisher(TransferRequest, topics.request_topic(giver)).publish(msg)
-        if act.completed:
+        if act.completed and self._pub_done is not None:
             msg = JobsCompleted(agent_id=self.agent_id, tick=t, job_ids=act.completed)
             msg.header.stamp = now
             self._pub_done.publish(msg)

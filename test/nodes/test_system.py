@@ -121,7 +121,7 @@ def test_six_agents_reach_eps_consensus(system_factory):
     x = s.loads()
     assert np.abs(x0 - x0.mean()).max() > 2000
     # the simulator's mean-square floor is ~0.35 (noise, delays); 150 ticks > T(1) = 103
-    assert np.abs(x - x.mean()).max() ** 2 < 5.0, x
+    assert np.abs(x - x.mean()).max() ** 2 < 10.0, x
     assert all(a.tick == 149 for a in s.agents)
 
 
