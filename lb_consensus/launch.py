@@ -100,6 +100,19 @@ def _stop(procs: dict[str, subprocess.Popen], names: list[str], timeout: float) 
             time.sleep(0.05)
 
 
+def _recorder_hears_all(node) -> bool:
+    """Whether the bag recorder subscribes to every lb topic that has a publisher."""
+    for name, _ in node.get_topic_names_and_types():
+        if not name.startswith('/lb/') or name == '/lb/control':
+            continue
+        if not node.count_publishers(name):
+            continue
+        subs = node.get_subscriptions_info_by_topic(name)
+        if not any(info.node_name == 'bag_recorder' for info in subs):
+            return False
+    return True
+
+
 def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
                         expected_control: int, timeout: float, procs) -> None:
     """Until every agent's load topic has its readers, and every node reads lb/control."""
@@ -118,8 +131,10 @@ def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
                               'before the start; see its log')
         if node.count_subscribers(topics.CONTROL_TOPIC) < expected_control:
             continue
-        if all(node.count_subscribers(topics.load_topic(i)) >= readers[i] + int(recorder)
-               for i in range(scenario.n)):
+        if not all(node.count_subscribers(topics.load_topic(i)) >= readers[i] + int(recorder)
+                   for i in range(scenario.n)):
+            continue
+        if not recorder or _recorder_hears_all(node):
             return
     raise LaunchError(f'discovery did not complete within {timeout:.0f} s '
                       f'({node.count_subscribers(topics.CONTROL_TOPIC)} of {expected_control} '

@@ -50,6 +50,9 @@ class JobSource(Node):
                                  CONTROL_QOS)
         self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
                                  RUN_CONTROL_QOS)
+        # a publisher per agent that can get jobs, before tick 0 (recorders match them)
+        for agent in np.unique(self.jobs.agents).tolist():
+            self._publisher(agent)
         self._bounds = np.searchsorted(self.jobs.ticks, np.arange(
             int(self.jobs.ticks[-1]) + 2 if self.jobs.count else 1), side='left')
 

@@ -144,6 +144,14 @@ class LoadAgent(Node):
         if arrivals:
             self.create_subscription(JobArrivals, topics.arrivals_topic(i), self._on_arrivals,
                                      CONTROL_QOS)
+        if jobs and self.scenario.links.kind == 'list':
+            # every publisher before tick 0, so that a recorder (and the receivers) match
+            # them before the first transfer: nothing sent is missing from a bag
+            for j in sorted(set(cfg.in_links) | set(cfg.out_links)):
+                self._publisher(JobTransfer, topics.transfer_topic(j))
+                self._publisher(TransferAck, topics.transfer_ack_topic(j))
+            for j in cfg.in_links:
+                self._publisher(TransferRequest, topics.request_topic(j))
         self._created_ns = time.monotonic_ns()
         self._timer = None
         if not shared:
