@@ -15,15 +15,16 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 	scripts/build_msgs.py
 PKG_SOURCES := setup.py setup.cfg package.xml
 
-.PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros paper
+.PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros bench-analyze paper
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
 	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
-	@echo 'make demo          set up if needed, then run the demo (output under runs/demo/)'
+	@echo 'make demo          set up, run six agents over DDS with a bag, analyse it (runs/demo/)'
 	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
 	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
 	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
+	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'
 	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
 	@echo 'make clean         remove $(VENV), build and run outputs'
 
@@ -56,8 +57,14 @@ test: setup
 	@echo "test: ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) ROS_AUTOMATIC_DISCOVERY_RANGE=$$ROS_AUTOMATIC_DISCOVERY_RANGE"
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(PY) -m pytest $(PYTEST_ARGS)
 
+# The main job: the six-node scenario over DDS (jobs moved between agent processes),
+# recorded, then analysed against the theory. Output: runs/demo/ (report.html, report.md).
+DEMO_DURATION ?= 40
 demo: setup
-	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(VENV)/bin/lb-demo-exchange --out runs/demo
+	rm -rf runs/demo && mkdir -p runs/demo
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(VENV)/bin/lb-launch config/six_node.yaml --mode jobs \
+	  --duration $(DEMO_DURATION) --bag runs/demo/bag
+	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/lb-analyze runs/demo/bag --out runs/demo --eps 1 10 100
 
 colcon-check: setup
 	@echo 'colcon-check: installing colcon (requirements-colcon.lock)'
@@ -70,6 +77,9 @@ bench-sim: setup
 
 bench-ros: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_ros.py --out runs/bench/ros.json
+
+bench-analyze: setup
+	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_analyze.py --out runs/bench/analyze.json
 
 paper: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) -m lb_consensus.paper --out runs/paper

@@ -60,13 +60,13 @@ class _Host(Node):
                                  RUN_CONTROL_QOS)
         self.timer = None
         if not agents[0].wait_for_start:
-            self.timer = self.create_timer(agents[0].tick_period / 2, self._on_timer)
+            self.timer = self.create_timer(agents[0]._poll_period(), self._on_timer)
 
     def _on_control(self, msg: RunControl) -> None:
         for agent in self.agents:
             agent.on_control(msg)
         if self.timer is None:
-            self.timer = self.create_timer(self.agents[0].tick_period / 2, self._on_timer)
+            self.timer = self.create_timer(self.agents[0]._poll_period(), self._on_timer)
 
     def _on_topology(self, msg: TopologyUpdate) -> None:
         src = np.asarray(msg.source_agents, dtype=np.int64)

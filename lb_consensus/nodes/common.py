@@ -65,19 +65,32 @@ def declare_scenario(node: Node, *, required: bool = True):
 
 
 class RunClock:
-    """Phases of a run: phase k is due at start + k * period / phases_per_tick (wall clock).
+    """Phases of a run: phase k is due at start + (k + offset) * period / phases_per_tick.
 
-    ``due(now)`` returns the phases that became due since the last call, in order, so a late
-    timer callback catches up instead of skipping; ``missed`` counts phases run late.
+    ``due(now)`` returns the phases that came due since the last call, in order, so a late
+    callback catches up instead of skipping. A phase run more than ``late_fraction`` of a
+    tick after it was due counts as ``missed`` (its neighbours may see it a tick late).
+    Drive it from a timer several times faster than the phases (``poll_period``), so that
+    timer jitter alone never makes a phase late.
     """
 
+    POLLS_PER_PHASE = 4
+
     def __init__(self, start_ns: int, period_s: float, phases_per_tick: int = 2,
-                 offset_phases: float = 0.0) -> None:
+                 offset_phases: float = 0.0, late_fraction: float = 0.25) -> None:
         self.start_ns = start_ns
+        self.period_s = period_s
         self.step_ns = period_s * 1e9 / phases_per_tick
         self.offset = offset_phases
+        self.late_ns = late_fraction * period_s * 1e9
         self.next = 0
         self.missed = 0
+        self.max_late_ms = 0.0
+
+    @property
+    def poll_period(self) -> float:
+        """Seconds between timer polls that keep phases within a fraction of a phase."""
+        return self.step_ns / 1e9 / self.POLLS_PER_PHASE
 
     @classmethod
     def from_control(cls, msg, phases_per_tick: int = 1, offset_phases: float = 0.0):
@@ -85,13 +98,21 @@ class RunClock:
         return cls(stamp_to_ns(msg.start_time), float(msg.tick_period), phases_per_tick,
                    offset_phases)
 
+    def due_ns(self, phase: int) -> float:
+        return self.start_ns + (phase + self.offset) * self.step_ns
+
     def due(self, now_ns: int) -> range:
-        k = int((now_ns - self.start_ns) / self.step_ns - self.offset + 1e-9)
+        k = math.floor((now_ns - self.start_ns) / self.step_ns - self.offset + 1e-9)
         if k < self.next:
             return range(0)
-        if k > self.next:
-            self.missed += k - self.next
         first, self.next = self.next, k + 1
+        late = now_ns - self.due_ns(first)
+        self.max_late_ms = max(self.max_late_ms, late / 1e6)
+        if late > self.late_ns:
+            # phases first..k were due at due_ns(j); late ones are those before now - late_ns
+            last_late = math.floor((now_ns - self.late_ns - self.start_ns) / self.step_ns
+                                   - self.offset + 1e-9)
+            self.missed += min(last_late, k) - first + 1
         return range(first, k + 1)
 
 

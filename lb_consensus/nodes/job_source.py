@@ -68,7 +68,7 @@ class JobSource(Node):
             return
         self.ticks = int(msg.ticks)
         self.clock = RunClock.from_control(msg, offset_phases=-0.25)
-        self.create_timer(float(msg.tick_period) / 4, self._on_timer)
+        self.create_timer(self.clock.poll_period, self._on_timer)
 
     def _on_ack(self, msg: ArrivalAck) -> None:
         entry = self.pending.pop(int(msg.batch_id), None)

@@ -159,7 +159,7 @@ class LoadAgent(Node):
                                      CONTROL_QOS)
             self.create_subscription(RunControl, topics.CONTROL_TOPIC, self.on_control,
                                      RUN_CONTROL_QOS)
-            self._timer = self.create_timer(self.tick_period / 2, self.on_timer)
+            self._timer = self.create_timer(self._poll_period(), self.on_timer)
 
     # -- parameters -------------------------------------------------------------------------
 
@@ -250,6 +250,9 @@ class LoadAgent(Node):
             for j in set(self._load_subs) - opened - self._ring:
                 self.destroy_subscription(self._load_subs.pop(j))
 
+    def _poll_period(self) -> float:
+        return self.tick_period / 2 / RunClock.POLLS_PER_PHASE
+
     def on_control(self, msg: RunControl) -> None:
         """The launcher's RunControl: the start of tick 0, the period and the ticks."""
         if not self.wait_for_start or self.clock is not None:
@@ -260,7 +263,7 @@ class LoadAgent(Node):
         self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period, 2)
         if self._timer is not None:
             self._timer.cancel()
-            self._timer = self.create_timer(self.tick_period / 2, self.on_timer)
+            self._timer = self.create_timer(self._poll_period(), self.on_timer)
 
     def _on_transfer(self, msg: JobTransfer) -> None:
         ack = self.core.on_transfer(int(msg.sender), int(msg.receiver), int(msg.transfer_id),
@@ -400,6 +403,7 @@ class LoadAgent(Node):
         return {'agent': self.agent_id, 'latency_ms': latency, 'ticks_published': self.tick + 1 if self.clock
                 else 0, 'queue': self.core.queue_length, 'mode': self.mode,
                 'late_phases': self.clock.missed if self.clock else 0,
+                'max_late_ms': round(self.clock.max_late_ms, 2) if self.clock else None,
                 'counters': self.core.counters,
                 'pending_jobs': len(self.core.pending_jobs()), 'heard': heard}
 

@@ -50,7 +50,7 @@ class TopologyManager(Node):
             return
         self.ticks = int(msg.ticks)
         self.clock = RunClock.from_control(msg, offset_phases=-0.25)
-        self._timer = self.create_timer(float(msg.tick_period) / 4, self._on_timer)
+        self._timer = self.create_timer(self.clock.poll_period, self._on_timer)
 
     def _on_timer(self) -> None:
         for t in self.clock.due(self.get_clock().now().nanoseconds):

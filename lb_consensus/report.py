@@ -1,0 +1,465 @@
+"""The report of an analysed run (``lb_consensus.analysis``): PNG plots, report.md, report.html.
+
+``write_report(result, out)`` writes, under ``out``:
+
+- ``trajectories.png``: the loads x_t^i with T(eps) (printed and protocol variants) marked;
+- ``averaged.png``: measured against the averaged model (nominal and estimated scenario),
+  and ||x_t - xbar(tau_t)||^2;
+- ``err.png``: Err(t) on a log scale; ``max_dev.png``: |D(t)|;
+- ``queues.png``: queues q_t^i and the jobs in queue (jobs mode) or queued work;
+- ``delays.png``: the observed delay histogram against the nominal p_k, and the network
+  latency;
+- ``report.md`` and ``report.html`` (self-contained: images base64-embedded) with the table
+  of predicted against measured figures; ``numbers.json`` with every number.
+
+``write_comparison(a, b, out)`` puts two runs side by side (overlaid plots and a table).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lb_consensus.analysis import Run, summary_rows
+
+__all__ = ['write_report', 'write_comparison', 'to_json', 'PLOTS']
+
+PLOTS = ('trajectories.png', 'averaged.png', 'err.png', 'max_dev.png', 'queues.png',
+         'delays.png')
+_ARRAY_KEYS = {'series', 'trajectory', 'values', 'values_ms', 'theory',
+               'disagreement_series'}
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def to_json(obj: Any) -> Any:
+    """The result without its arrays (and the run object), as JSON-serialisable values."""
+    if isinstance(obj, dict):
+        return {str(k): to_json(v) for k, v in obj.items()
+                if k not in _ARRAY_KEYS and not isinstance(v, (np.ndarray, Run))}
+    if isinstance(obj, (list, tuple)):
+        return [to_json(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def run_summary(result: dict[str, Any]) -> dict[str, Any]:
+    """The run's identity and warnings (JSON)."""
+    run = result['run']
+    return {'bag': str(run.path), 'scenario': run.scenario.name, 'mode': run.mode,
+            'agents': run.n, 'ticks': run.ticks, 'tick_period_s': run.tick_period,
+            'messages': run.message_count, 'missing_agent_ticks': run.missing_ticks,
+            'missing_per_agent': run.missing_per_agent,
+            'duplicate_loads': run.duplicate_loads, 'warnings': list(run.warnings)}
+
+
+def numbers(result: dict[str, Any]) -> dict[str, Any]:
+    """Every number of the analysis (no arrays), for numbers.json and --json."""
+    met = result['metrics']
+    return to_json({
+        'run': run_summary(result),
+        'table': [{'figure': a, 'predicted': b, 'measured': c}
+                  for a, b, c in summary_rows(result)],
+        'metrics': {'final': met['final'], 'makespan': met['makespan'],
+                    'sojourn': met['sojourn']},
+        'ledger': result['ledger'], 'estimates': result['estimates'],
+        'compare': result['compare'],
+    })
+
+
+# -- plots --------------------------------------------------------------------------------
+
+def _t_marks(result: dict[str, Any]) -> list[tuple[float, str, str, str]]:
+    cmp = result['compare']
+    marks = []
+    styles = ['--', ':', '-.', (0, (5, 1))]
+    for k, e in enumerate(cmp['eps']):
+        row = (cmp['models']['nominal'].get('T') or {}).get(str(e)) or {}
+        for variant, color in (('protocol', 'k'), ('printed', 'tab:red')):
+            v = row.get(variant)
+            if v and v.get('T_ticks') is not None:
+                marks.append((float(v['T_ticks']), color, styles[k % len(styles)],
+                              f'T({e:g}) {variant} = {v["T_ticks"]:.0f}'))
+    return marks
+
+
+def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
+    plt = _plt()
+    run, met, cmp, est = (result[k] for k in ('run', 'metrics', 'compare', 'estimates'))
+    t = met['ticks']
+    x = met['x']
+    n = run.n
+    many = n > 12
+    lw = 0.4 if many else 1.2
+    written = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        written.append(name)
+
+    # trajectories with T(eps)
+    fig, ax = plt.subplots(figsize=(9, 4.6))
+    for i in range(n):
+        ax.plot(t, x[:, i], lw=lw, label=None if many else f'agent {i}')
+    ax.plot(t, met['xbar'], 'k', lw=0.8, alpha=0.6, label='x̄_t = Σq / Σp')
+    for tick, color, ls, label in _t_marks(result):
+        ax.axvline(tick, color=color, ls=ls, lw=1, label=label)
+    ax.set(xlabel='tick t', ylabel='load x = q / p (ticks)',
+           title=f'{run.scenario.name} ({run.mode} mode): measured loads, T(ε) marked')
+    ax.legend(fontsize=7, ncol=2)
+    save(fig, 'trajectories.png')
+
+    # measured against averaged
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.6))
+    nom = cmp['models']['nominal'].get('trajectory')
+    estd = cmp['models']['estimated'].get('trajectory')
+    show = range(n) if not many else np.linspace(0, n - 1, 8).astype(int)
+    for i in show:
+        a1.plot(t, x[:, i], '-', lw=1.0, color=f'C{i % 10}')
+        if nom is not None:
+            a1.plot(t, nom[:, i], '--', lw=0.9, color=f'C{i % 10}')
+        if estd is not None:
+            a1.plot(t, estd[:, i], ':', lw=0.9, color=f'C{i % 10}')
+    a1.plot([], [], 'k-', label='measured')
+    a1.plot([], [], 'k--', label='averaged (nominal)')
+    a1.plot([], [], 'k:', label='averaged (estimated)')
+    a1.set(xlabel='tick t', ylabel='load', title='measured vs averaged model')
+    a1.legend(fontsize=7)
+    for name, style in (('nominal', '-'), ('estimated', '--')):
+        d = cmp['models'][name].get('distance')
+        if d is not None:
+            a2.semilogy(t, np.maximum(d['series'], 1e-3), style,
+                        label=f'{name}: max {d["max"]:.3g} at t={d["tick_of_max"]}')
+            a2.semilogy(t, np.maximum(d['disagreement_series'], 1e-3), style, lw=0.8,
+                        label=f'{name}, common level removed: max '
+                              f'{d["disagreement_max"]:.3g}')
+    a2.set(xlabel='tick t', ylabel='||x_t - x̄(τ_t)||²', title='distance to the averaged model')
+    a2.legend(fontsize=7)
+    save(fig, 'averaged.png')
+
+    # Err(t)
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    ax.semilogy(t, np.maximum(met['err'], 1e-12), label='Err(t) measured')
+    if nom is not None:
+        p = np.asarray(run.scenario.agents.productivity)
+        xb = (nom * p).sum(axis=1) / p.sum()
+        ax.semilogy(t, np.maximum(np.sqrt(((nom - xb[:, None]) ** 2).mean(axis=1)), 1e-12),
+                    '--', label='averaged model (nominal)')
+    for e in cmp['eps']:
+        ax.axhline(math.sqrt(e), color='tab:green', lw=0.7, ls=':', label=f'√ε, ε = {e:g}')
+    ax.set(xlabel='tick t', ylabel='Err(t) = sqrt(mean (x_i - x̄)²)', title='Err(t), log scale')
+    ax.legend(fontsize=7)
+    save(fig, 'err.png')
+
+    # |D(t)|
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    ax.plot(t, met['max_dev'])
+    ax.set_yscale('symlog', linthresh=1.0)
+    ax.set(xlabel='tick t', ylabel='|D(t)| = max_i |x_i - x̄|', title='|D(t)|')
+    save(fig, 'max_dev.png')
+
+    # queues
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.2))
+    for i in range(n):
+        a1.plot(t, met['q'][:, i], lw=lw, label=None if many else f'agent {i}')
+    a1.set(xlabel='tick t', ylabel='queue q (work units)', title='queues')
+    if not many:
+        a1.legend(fontsize=7, ncol=2)
+    if run.mode == 'jobs':
+        a2.plot(t, met['jobs_in_queue'], label='jobs in queue (Σ jobs_queued)')
+        a2.set(ylabel='jobs')
+        a2b = a2.twinx()
+        a2b.plot(t, met['queued_work'], color='tab:orange', lw=0.8, label='queued work')
+        a2b.set_ylabel('work units')
+        a2b.legend(fontsize=7, loc='upper center')
+    else:
+        a2.plot(t, met['queued_work'], label='queued work Σq')
+        a2.set(ylabel='work units')
+    if met['makespan'] is not None:
+        a2.axvline(met['makespan'], color='k', ls='--', label=f'makespan {met["makespan"]}')
+    a2.set(xlabel='tick t', title='jobs / work in queue')
+    a2.legend(fontsize=7)
+    save(fig, 'queues.png')
+
+    # delays
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.2))
+    d = est['delays']
+    if d.get('counts'):
+        k = np.arange(len(d['p_k']))
+        a1.bar(k - 0.2, d['p_k'], 0.4, label=f'observed ({d["samples"]} samples)')
+        nominal = np.asarray(d['nominal'])
+        a1.bar(np.arange(len(nominal)) + 0.2, nominal, 0.4, label='nominal p_k')
+        for e in d['per_link'][:12]:
+            a1.plot(k[:len(e['p_k'])] - 0.2, e['p_k'], '.', ms=4, alpha=0.7)
+        a1.set_xticks(k)
+        a1.legend(fontsize=7)
+    else:
+        a1.text(0.5, 0.5, 'no LinkDelay in the bag', ha='center', transform=a1.transAxes)
+    a1.set(xlabel='delay (ticks)', ylabel='probability', title='delays used (dots: per link)')
+    lat = est['latency']
+    if lat.get('samples'):
+        v = lat['values_ms']
+        a2.hist(v, bins=60, log=True)
+        a2.axvline(lat['median_ms'], color='k', ls='--', label=f'median {lat["median_ms"]:.2f}')
+        a2.axvline(lat['p95_ms'], color='tab:red', ls=':', label=f'p95 {lat["p95_ms"]:.2f}')
+        a2.legend(fontsize=7)
+    a2.set(xlabel='ms', ylabel='LoadStamped', title='network latency (receive - header.stamp)')
+    save(fig, 'delays.png')
+    return written
+
+
+# -- text -----------------------------------------------------------------------------------
+
+def _md_table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> str:
+    esc = (lambda s: str(s).replace('|', '\\|'))
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    lines += ['| ' + ' | '.join(esc(c) for c in r) + ' |' for r in rows]
+    return '\n'.join(lines)
+
+
+def _sections(result: dict[str, Any]) -> list[tuple[str, str]]:
+    """(title, markdown body) of the report's text sections."""
+    run, met, led, est, cmp = (result[k] for k in ('run', 'metrics', 'ledger', 'estimates',
+                                                    'compare'))
+    secs = []
+    info = [f'- bag: `{run.path}` ({run.message_count} messages)',
+            f'- scenario: {run.scenario.name}, mode {run.mode}, {run.n} agents, {run.ticks} '
+            f'ticks of {run.tick_period:g} s',
+            f'- missing agent-ticks: {run.missing_ticks}; duplicate LoadStamped: '
+            f'{run.duplicate_loads}']
+    info += [f'- **warning**: {w}' for w in run.warnings]
+    secs.append(('Run', '\n'.join(info)))
+    secs.append(('Predicted against measured',
+                 _md_table(summary_rows(result), ('figure', 'predicted', 'measured'))))
+    if led['kind'] == 'jobs':
+        s = led['status']
+        body = [f'- **{"balanced" if led["balanced"] else "NOT balanced"}**: {s["arrived"]} '
+                f'jobs arrived ({s["initial"]} initial, {s["new"]} new): {s["completed"]} '
+                f'completed, {s["queued"]} queued, {s["in_flight"]} in flight, '
+                f'{led["counts"]["lost"]} lost',
+                f'- transfers: {led["transfers"]}', f'- arrival batches: '
+                f'{led["arrival_batches"]}']
+        body += [f'- problem: {p}' for p in led['problems'][:20]]
+        for kind, items in led['listed'].items():
+            if items:
+                body.append(f'- {kind.replace("_", " ")} ({led["counts"][kind]}):')
+                body += [f'    - {x}' for x in items[:20]]
+        rows = [(a['agent'], a['tick'], a['reported_queued'], a['reconstructed_queued'],
+                 a['reported_pending'], f'{a["pending_low"]}..{a["pending_high"]}',
+                 'ok' if a['ok'] else 'MISMATCH') for a in led['per_agent']]
+        body.append('\nPer agent at its last LoadStamped:\n\n' + _md_table(
+            rows, ('agent', 'tick', 'jobs_queued', 'from the bag', 'transfers_pending',
+                   'from the bag', '')))
+        so = met.get('sojourn') or {}
+        if so.get('completed'):
+            body.append(f'\nSojourn (arrival tick to completion tick) of {so["completed"]} '
+                        f'completed jobs: mean {so["mean"]:.1f}, median {so["median"]:.1f}, '
+                        f'p95 {so["p95"]:.1f}, max {so["max"]:.0f} ticks')
+        secs.append(('Job ledger', '\n'.join(body)))
+    else:
+        secs.append(('Work ledger (fluid mode)', '\n'.join([
+            f'- {led["note"]}',
+            f'- initial {led["initial_work"]:.2f} + arrived {led["arrived_work"]:.2f}; '
+            f'completed {led["completed_work"]:.2f}; queued at the end '
+            f'{led["queued_work"]:.2f}',
+            f'- work created by the protocol: {led["created_work"]:.3f} (sum of the '
+            f'controls {led["sum_of_controls"]:.3f}, clipping at 0: '
+            f'{led["clipped_work"]:.3f})'])))
+    nz = est['noise']
+    lk = est['links']
+    body = ['- noise: ' + (f'sigma = {nz["sigma"]:.4f} pooled (neighbour '
+                             f'{_g(nz.get("sigma_neighbor"))}, own {_g(nz.get("sigma_own"))})'
+                             f' from {nz["samples"]} (agent, tick) residuals; nominal '
+                             f'{nz["nominal"]}' if nz.get('identifiable') else
+                             f'not identifiable ({nz.get("note")}); nominal {nz["nominal"]}'),
+            f'- links: {lk.get("ticks_observed", 0)} ticks of TopologyUpdate; links outside '
+            f'E_max: {lk.get("links_outside_E_max", 0)}']
+    ind = lk.get('independence')
+    if ind:
+        pairs = [round(p['correlation'], 3) for p in ind['pairs'][:6]]
+        body.append(f'- independence (A2b): pairwise {pairs}'
+                    f', lag-1 {[round(v["lag1_autocorrelation"], 3) for v in ind["lag1"][:6]]}'
+                    f' (bound {ind["bound_3_over_sqrt_N"]:.3f})')
+    d = est['delays']
+    if d.get('p_k'):
+        body.append(f'- delays: p_k = {[round(v, 4) for v in d["p_k"]]} from {d["samples"]} '
+                    f'samples (nominal {d["nominal"]}), mean {d["mean"]:.3f} (nominal '
+                    f'{d["nominal_mean"]:.3f}), max {d["observed_max"]}')
+    lat = est['latency']
+    if lat.get('samples'):
+        body.append(f'- network latency: median {lat["median_ms"]:.3f} ms, p95 '
+                    f'{lat["p95_ms"]:.3f} ms, p99 {lat["p99_ms"]:.3f} ms, max '
+                    f'{lat["max_ms"]:.3f} ms (tick {lat["tick_ms"]:.0f} ms; '
+                    f'{100 * lat["over_half_tick"]:.2f} % over half a tick)')
+    secs.append(('Estimates from the bag', '\n'.join(body)))
+    rows = []
+    for k, v in cmp['assumptions'].items():
+        if isinstance(v, dict):
+            rows.append((k, {True: 'holds', False: 'VIOLATED', None: 'not checked'}[v.get(
+                'holds')], v.get('text', '')))
+    body = [_md_table(rows, ('assumption', '', 'how')),
+            '\nInside the paper\'s assumptions: '
+            f'**{"yes" if cmp["assumptions"]["inside"] else "no"}**']
+    for name in ('nominal', 'estimated'):
+        m = cmp['models'][name]
+        dist = m.get('distance')
+        if dist:
+            body.append(f'- {name} model: max_t ||x_t - x̄(τ_t)||² = {dist["max"]:.4g} at t = '
+                        f'{dist["tick_of_max"]}, final {dist["final"]:.4g}, first / second half '
+                        f'mean {dist["mean_first_half"]:.4g} / {dist["mean_second_half"]:.4g} '
+                        f'({dist["trend"]}); common level removed: max '
+                        f'{dist["disagreement_max"]:.4g}, final {dist["disagreement_final"]:.4g};'
+                        f' final level offset {dist["level_offset_final"]:+.3f}; |Re λ2| '
+                        f'{m.get("abs_re_lambda2")}')
+    secs.append(('Assumptions and the averaged model', '\n'.join(body)))
+    return secs
+
+
+def _g(v: Any) -> str:
+    return '-' if v is None else f'{v:.4f}'
+
+
+def write_report(result: dict[str, Any], out: str | Path) -> Path:
+    """Plots, report.md, report.html and numbers.json under ``out``; returns report.html."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    images = _plot_all(result, out)
+    secs = _sections(result)
+    title = f'lb-analyze: {result["run"].scenario.name} ({result["run"].mode} mode)'
+    md = [f'# {title}', '']
+    for name, body in secs:
+        md += [f'## {name}', '', body, '']
+    md += ['## Plots', ''] + [f'![{im}]({im})' for im in images]
+    (out / 'report.md').write_text('\n'.join(md) + '\n')
+    (out / 'numbers.json').write_text(json.dumps(numbers(result), indent=1) + '\n')
+    (out / 'report.html').write_text(_html(title, secs, [out / im for im in images]))
+    return out / 'report.html'
+
+
+def _html(title: str, secs: list[tuple[str, str]], images: list[Path]) -> str:
+    parts = [f'<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}'
+             '</title><style>body{font-family:sans-serif;max-width:1300px;margin:auto}'
+             'table{border-collapse:collapse}td,th{border:1px solid #aaa;padding:3px 7px;'
+             'font-size:13px}img{max-width:100%}code{background:#eee}</style></head><body>',
+             f'<h1>{html.escape(title)}</h1>']
+    for name, body in secs:
+        parts.append(f'<h2>{html.escape(name)}</h2>')
+        parts.append(_md_to_html(body))
+    parts.append('<h2>Plots</h2>')
+    for im in images:
+        data = base64.b64encode(im.read_bytes()).decode()
+        parts.append(f'<p><img alt="{im.name}" src="data:image/png;base64,{data}"></p>')
+    parts.append('</body></html>')
+    return '\n'.join(parts) + '\n'
+
+
+def _md_to_html(body: str) -> str:
+    """The small markdown subset the sections use: tables, bullets, bold, code."""
+    import re
+
+    def inline(s: str) -> str:
+        s = html.escape(s)
+        s = re.sub(r'\*\*(.+?)\*\*', r'<b>\1</b>', s)
+        return re.sub(r'`(.+?)`', r'<code>\1</code>', s)
+
+    out, table, items = [], [], []
+
+    def flush() -> None:
+        if table:
+            rows = [r for r in table if not set(r.replace('|', '').strip()) <= set('-')]
+            out.append('<table>')
+            for k, r in enumerate(rows):
+                cells = [c.strip().replace('\\|', '|') for c in
+                         re.split(r'(?<!\\)\|', r.strip().strip('|'))]
+                tag = 'th' if k == 0 else 'td'
+                out.append('<tr>' + ''.join(f'<{tag}>{inline(c)}</{tag}>' for c in cells)
+                           + '</tr>')
+            out.append('</table>')
+            table.clear()
+        if items:
+            out.append('<ul>' + ''.join(f'<li>{inline(i)}</li>' for i in items) + '</ul>')
+            items.clear()
+
+    for line in body.splitlines():
+        s = line.strip()
+        if s.startswith('|'):
+            if items:
+                flush()
+            table.append(s)
+        elif s.startswith('- '):
+            if table:
+                flush()
+            items.append(('↳ ' if line.startswith('    ') else '') + s[2:])
+        else:
+            flush()
+            if s:
+                out.append(f'<p>{inline(s)}</p>')
+    flush()
+    return '\n'.join(out)
+
+
+# -- two runs -------------------------------------------------------------------------------
+
+def write_comparison(a: dict[str, Any], b: dict[str, Any], out: str | Path) -> Path:
+    """Two runs side by side: overlaid plots (compare.png) and a table (compare.md/.html)."""
+    plt = _plt()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = [f'A: {r["run"].path.name} ({r["run"].mode})' for r in (a,)] + \
+        [f'B: {r["run"].path.name} ({r["run"].mode})' for r in (b,)]
+    fig, axes = plt.subplots(2, 2, figsize=(13, 8))
+    for r, name, style in ((a, names[0], '-'), (b, names[1], '--')):
+        m = r['metrics']
+        t = m['ticks']
+        axes[0, 0].semilogy(t, np.maximum(m['err'], 1e-12), style, label=name)
+        axes[0, 1].plot(t, m['max_dev'], style, label=name)
+        key = 'jobs_in_queue' if r['run'].mode == 'jobs' else 'queued_work'
+        axes[1, 0].plot(t, m[key], style, label=f'{name}: {key.replace("_", " ")}')
+        for i in range(min(r['run'].n, 10)):
+            axes[1, 1].plot(t, m['x'][:, i], style, color=f'C{i}', lw=0.9)
+    axes[0, 0].set(title='Err(t)', xlabel='tick t')
+    axes[0, 1].set(title='|D(t)|', xlabel='tick t')
+    axes[0, 1].set_yscale('symlog', linthresh=1.0)
+    axes[1, 0].set(title='jobs / work in queue', xlabel='tick t')
+    axes[1, 1].set(title='loads (solid A, dashed B)', xlabel='tick t')
+    for ax in axes.flat[:3]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / 'compare.png', dpi=110)
+    plt.close(fig)
+    ra, rb = summary_rows(a), summary_rows(b)
+    db = {r[0]: r for r in rb}
+    rows = [(r[0], r[1], r[2], db[r[0]][2] if r[0] in db else '-') for r in ra]
+    rows += [(r[0], r[1], '-', r[2]) for r in rb if r[0] not in {x[0] for x in ra}]
+    rows.insert(0, ('bag', '', str(a['run'].path), str(b['run'].path)))
+    rows.insert(1, ('mode / ticks', '', f'{a["run"].mode} / {a["run"].ticks}',
+                    f'{b["run"].mode} / {b["run"].ticks}'))
+    table = _md_table(rows, ('figure', 'predicted (A)', 'A', 'B'))
+    (out / 'compare.md').write_text(f'# lb-analyze: A against B\n\n{table}\n\n'
+                                    '![compare](compare.png)\n')
+    (out / 'compare.html').write_text(_html('lb-analyze: A against B',
+                                            [('Table', table)], [out / 'compare.png']))
+    (out / 'compare.json').write_text(json.dumps({'A': numbers(a), 'B': numbers(b)},
+                                                 indent=1) + '\n')
+    return out / 'compare.html'
