@@ -17,6 +17,7 @@ Conventions (used everywhere in the package):
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+import functools
 import math
 from pathlib import Path
 from typing import Any
@@ -463,9 +464,28 @@ def parse_scenario(raw: Any, *, source: str = '') -> Scenario:
     )
 
 
+# libyaml's parser where PyYAML has it (a 1024-agent file parses ~50x faster)
+_YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario YAML file."""
+    """Read and validate a scenario YAML file (cached: K agents in a process read it once)."""
     path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError:
+        stat = None
+    if stat is not None and not path.is_dir():
+        return _load_cached(str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    return _load(path)
+
+
+@functools.lru_cache(maxsize=16)
+def _load_cached(path: str, mtime_ns: int, size: int) -> Scenario:
+    return _load(Path(path))
+
+
+def _load(path: Path) -> Scenario:
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -473,7 +493,7 @@ def load_scenario(path: str | Path) -> Scenario:
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
         raise ScenarioError(f'{path}: cannot be read as a scenario file ({err})') from None
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as err:
         mark = getattr(err, 'problem_mark', None)
         where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
