@@ -2,28 +2,26 @@
 
 from __future__ import annotations
 
-import array
 import signal
 import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 from conftest import spin_until
 
 rclpy = pytest.importorskip('rclpy')
 msgs = pytest.importorskip('lb_consensus_msgs.msg')
-from builtin_interfaces.msg import Time  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
-from std_msgs.msg import Header, String  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
 
 from lb_consensus import bags  # noqa: E402
+from msg_samples import as_plain, filled  # noqa: E402
 from lb_consensus.nodes.bag_recorder import BagRecorder  # noqa: E402
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS  # noqa: E402
 from lb_consensus.topics import CONTROL_TOPIC, delay_topic, load_topic, transfer_topic  # noqa
@@ -35,50 +33,6 @@ RUN_CONTROL = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SCENARIO = 'name: recorder_test\nagents: 3\n'
 RECORDER = [sys.executable, '-m', 'lb_consensus.nodes.bag_recorder', '--ros-args']
-
-
-def sample_value(type_name: str, k: int):
-    if type_name.startswith('sequence<'):
-        return [sample_value(type_name[len('sequence<'):-1], k + i) for i in range(3)]
-    if type_name == 'boolean':
-        return True
-    if type_name in ('uint32', 'uint64'):
-        return 1_000 + 7 * k if type_name == 'uint32' else 2**40 + 11 * k
-    if type_name in ('int32', 'int64'):
-        return -3 - k
-    if type_name == 'double':
-        return 0.125 * (k + 1) + 1e-9
-    if type_name == 'string':
-        return f'value {k} \u00e9'
-    if type_name == 'builtin_interfaces/Time':
-        return Time(sec=1_700_000_000 + k, nanosec=123_456_789 + k)
-    if type_name == 'std_msgs/Header':
-        return Header(stamp=sample_value('builtin_interfaces/Time', k), frame_id=f'agent_{k}')
-    if type_name.startswith('lb_consensus_msgs/'):
-        return filled(type_name.split('/')[-1], k)
-    raise AssertionError(type_name)
-
-
-def filled(name: str, k: int = 1):
-    cls = getattr(msgs, name)
-    msg = cls()
-    for i, (field, type_name) in enumerate(cls.get_fields_and_field_types().items()):
-        setattr(msg, field, sample_value(type_name, k + i))
-    return msg
-
-
-def as_plain(value):
-    """rclpy or rosbags message -> nested dict/list, so both compare and a mismatch names it."""
-    if hasattr(value, 'get_fields_and_field_types'):
-        return {f: as_plain(getattr(value, f)) for f in value.get_fields_and_field_types()}
-    if hasattr(value, '__dataclass_fields__'):
-        return {f: as_plain(getattr(value, f)) for f in value.__dataclass_fields__
-                if f != '__msgtype__'}
-    if isinstance(value, (list, tuple, array.array, np.ndarray)):
-        return [as_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import array
 import importlib
 
 import pytest
@@ -11,10 +10,9 @@ from conftest import spin_until
 
 rclpy = pytest.importorskip('rclpy')
 msgs = importlib.import_module('lb_consensus_msgs.msg')
-from builtin_interfaces.msg import Time  # noqa: E402
+from msg_samples import as_plain, filled  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from std_msgs.msg import Header  # noqa: E402
 
 from lb_consensus.nodes.qos import CONTROL_QOS  # noqa: E402
 
@@ -23,48 +21,6 @@ pytestmark = pytest.mark.ros
 MESSAGE_TYPES = ['Job', 'LoadStamped', 'JobTransfer', 'TransferAck', 'TopologyUpdate',
                  'JobArrivals', 'ArrivalAck', 'JobsCompleted', 'LinkDelay', 'RunControl',
                  'TransferRequest']
-
-
-def sample_value(type_name: str, k: int):
-    """A distinct, non-default value for a field of rosidl type ``type_name``."""
-    if type_name.startswith('sequence<'):
-        inner = type_name[len('sequence<'):-1]
-        return [sample_value(inner, k + i) for i in range(3)]
-    if type_name == 'boolean':
-        return True
-    if type_name in ('uint32', 'uint64'):
-        return 1_000 + 7 * k if type_name == 'uint32' else 2**40 + 11 * k
-    if type_name in ('int32', 'int64'):
-        return -3 - k
-    if type_name == 'double':
-        return 0.125 * (k + 1) + 1e-9
-    if type_name == 'string':
-        return f'value {k} \u00e9'
-    if type_name == 'builtin_interfaces/Time':
-        return Time(sec=1_700_000_000 + k, nanosec=123_456_789 + k)
-    if type_name == 'std_msgs/Header':
-        return Header(stamp=sample_value('builtin_interfaces/Time', k), frame_id=f'agent_{k}')
-    if type_name.startswith('lb_consensus_msgs/'):
-        return filled(type_name.split('/')[-1], k)
-    raise AssertionError(f'no sample for field type {type_name}')
-
-
-def filled(name: str, k: int = 1):
-    """A message of type ``name`` with every field set to a non-default value."""
-    cls = getattr(msgs, name)
-    msg = cls()
-    for i, (field, type_name) in enumerate(cls.get_fields_and_field_types().items()):
-        setattr(msg, field, sample_value(type_name, k + i))
-    return msg
-
-
-def as_plain(value):
-    """Message -> nested dict/list, so a mismatch names the field."""
-    if hasattr(value, 'get_fields_and_field_types'):
-        return {f: as_plain(getattr(value, f)) for f in value.get_fields_and_field_types()}
-    if isinstance(value, (list, tuple, array.array)):
-        return [as_plain(v) for v in value]
-    return value
 
 
 def test_sample_messages_differ_from_defaults():
