@@ -154,10 +154,11 @@ class AgentConfig:
     max_delay: int = 0
     retry_ticks: int = 3
     seed: int = 0
+    redistribution: bool = True  # False: the paper's baseline, every agent serves its own jobs
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: str | None = None,
-                      retry_ticks: int = 3) -> AgentConfig:
+                      retry_ticks: int = 3, redistribution: bool = True) -> AgentConfig:
         """The agent's view of a scenario (links with a random extra part need the topology)."""
         n = scenario.n
         if not 0 <= agent_id < n:
@@ -184,7 +185,7 @@ class AgentConfig:
             mode=mode or scenario.protocol.mode, step_kind=step.kind, alpha=step.alpha,
             step_a=step.a, step_b=step.b, noise=meas.noise, sigma_own=meas.sigma_own,
             sigma_neighbor=meas.sigma_neighbor, max_delay=meas.max_delay,
-            retry_ticks=retry_ticks, seed=scenario.seed)
+            retry_ticks=retry_ticks, seed=scenario.seed, redistribution=redistribution)
 
     def step_at(self, t: int) -> float:
         return self.alpha if self.step_kind == 'constant' else self.step_a / (t + self.step_b)
@@ -452,7 +453,7 @@ class AgentCore:
         self.counters['measurements_used'] += len(used)
         own = self._own_snapshot + protocol.noise(self.rng, cfg.noise, cfg.sigma_own, ())
         y_own = own / self.p
-        if used:
+        if used and cfg.redistribution:
             p_nb = np.array([m.productivity for _, m in used])
             q_nb = np.array([m.queue for _, m in used])
             q_nb = q_nb + protocol.noise(self.rng, cfg.noise, cfg.sigma_neighbor, len(used))

@@ -1,9 +1,9 @@
 """lb-launch: run a scenario over DDS, one OS process per agent, and record it.
 
 ``lb-launch CONFIG [--duration S] [--bag DIR] [--agents-per-process K] [--mode paper|jobs]
-[--tick-period P]`` starts the agents (``load_agent``; with K > 1, ``agent_host`` with K
-agents per process), the ``topology_manager``, the ``job_source`` and, with ``--bag``, the
-``bag_recorder``, each with the command line ``ros2 run lb_consensus <exe> --ros-args ...``
+[--tick-period P] [--no-redistribution]`` starts the agents (``load_agent``; with K > 1,
+``agent_host`` with K agents per process), the ``topology_manager``, the ``job_source``
+and, with ``--bag``, the ``bag_recorder``, each with the command line ``ros2 run lb_consensus <exe> --ros-args ...``
 would use (printed). It waits until every agent hears its neighbours and the recorder hears
 everyone, then publishes the RunControl that fixes tick 0 half a second ahead: every node
 ticks at start + t * period on its own clock. When the agents have done their ticks (or
@@ -58,12 +58,14 @@ class Plan:
 
 
 def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None,
-         bag: Path | None, tick_period: float) -> Plan:
+         bag: Path | None, tick_period: float, redistribution: bool = True) -> Plan:
     """The command lines for every process of the run."""
     common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
     agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
     if mode:
         agent += ['-p', f'mode:={mode}']
+    if not redistribution:
+        agent += ['-p', 'redistribution:=false']
     p = Plan()
     n = scenario.n
     if per_process <= 1:
@@ -150,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--agents-per-process', type=int, default=1, metavar='K')
     parser.add_argument('--mode', choices=('paper', 'jobs'), help="default: the scenario's")
     parser.add_argument('--tick-period', type=float, default=0.1, help='seconds per tick')
+    parser.add_argument('--no-redistribution', action='store_true',
+                        help='the baseline: agents serve only their own jobs')
     parser.add_argument('--discovery-timeout', type=float, default=None,
                         help='seconds to wait for discovery (default 20 + n / 20)')
     args = parser.parse_args(argv)
@@ -176,7 +180,7 @@ def _run(args: argparse.Namespace) -> int:
     logs = (bag.parent / f'{bag.name}.logs') if bag else Path('runs/launch') / scenario.name
     logs.mkdir(parents=True, exist_ok=True)
     p = plan(scenario, config, per_process=args.agents_per_process, mode=args.mode, bag=bag,
-             tick_period=args.tick_period)
+             tick_period=args.tick_period, redistribution=not args.no_redistribution)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     print(f'lb-launch: {scenario.name}: {scenario.n} agents, {ticks} ticks of '
           f'{args.tick_period:g} s, mode {args.mode or scenario.protocol.mode}, '

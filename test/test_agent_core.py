@@ -231,3 +231,15 @@ def test_agent_queue_follows_the_engine_rules(ops):
             eng.release(moved)
         assert q.ids() == list(eng.queue(0))
         assert q.work == pytest.approx(float(eng.queued_work()[0]), abs=1e-9)
+
+
+def test_without_redistribution_agents_keep_their_jobs():
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    cfg = AgentConfig.from_scenario(s, 0, mode='jobs', redistribution=False)
+    a = AgentCore(cfg, initial_jobs=[JobRecord(k, 1.0, 0, 0) for k in range(50)])
+    a.on_load(1, 1, 0, 0.0, 0.75, 0)
+    a.publish_state(0)
+    a.on_topology(0, [1], [0])
+    act = a.compute(0)
+    assert not act.transfers and not act.requests and act.control == 0.0
+    assert a.queue_length == pytest.approx(50 - 2.0)  # only served, p = 2

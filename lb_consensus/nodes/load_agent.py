@@ -91,13 +91,15 @@ class LoadAgent(Node):
         retry = self._param('retry_ticks', 3, 'ticks before an unacknowledged transfer is '
                             'sent again', int, minimum=1)
         self.print_summary = self._param('summary', False, 'print a JSON summary at exit', bool)
+        redistribution = self._param('redistribution', True, 'apply the protocol (false: the '
+                                     'baseline without redistribution)', bool)
         try:
             if path:
                 self.scenario = load_scenario(path)
             else:
                 self.scenario = self._scenario_from_parameters()
             cfg = AgentConfig.from_scenario(self.scenario, self.agent_id, mode=mode or None,
-                                            retry_ticks=retry)
+                                            retry_ticks=retry, redistribution=redistribution)
         except ScenarioError as err:
             raise ParameterError(str(err)) from None
         self.mode = cfg.mode
