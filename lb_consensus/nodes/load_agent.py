@@ -403,7 +403,8 @@ class LoadAgent(Node):
                     'p99': float(np.percentile(every, 99)), 'max': float(every[-1])}
                    if every.size else {'count': 0})
         return {'agent': self.agent_id, 'latency_ms': latency,
-                'ticks_published': self.tick + 1 if self.clock else 0, 'queue': self.core.queue_length, 'mode': self.mode,
+                'ticks_published': self.tick + 1 if self.clock else 0,
+                'queue': self.core.queue_length, 'mode': self.mode,
                 'late_phases': self.clock.missed if self.clock else 0,
                 'max_late_ms': round(self.clock.max_late_ms, 2) if self.clock else None,
                 'counters': self.core.counters,
