@@ -7,9 +7,10 @@ and, with ``--bag``, the ``bag_recorder``, each with the command line
 ``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed). It waits until every
 agent hears its neighbours and the recorder hears everyone, then publishes the RunControl
 that fixes tick 0 half a second ahead: every node ticks at start + t * period on its own
-clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it stops the rest, closes the bag, prints where it is
-and a table of the agents, and exits non-zero if any child failed. Output (child logs, the
-agents' summaries) goes next to the bag, or to runs/launch/<scenario> without one.
+clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
+stops the rest, closes the bag, prints where it is and a table of the agents, and exits
+non-zero if any child failed. Output (child logs, the agents' summaries) goes next to the
+bag, or to runs/launch/<scenario> without one.
 """
 
 from __future__ import annotations
