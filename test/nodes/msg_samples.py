@@ -6,6 +6,7 @@ import array
 import importlib
 
 from builtin_interfaces.msg import Time
+import numpy as np
 from std_msgs.msg import Header
 
 msgs = importlib.import_module('lb_consensus_msgs.msg')
@@ -47,9 +48,14 @@ def filled(name: str, k: int = 1):
 
 
 def as_plain(value):
-    """Message -> nested dict/list, so a mismatch names the field."""
+    """rclpy or rosbags message -> nested dict/list, so both compare and a mismatch names it."""
     if hasattr(value, 'get_fields_and_field_types'):
         return {f: as_plain(getattr(value, f)) for f in value.get_fields_and_field_types()}
-    if isinstance(value, (list, tuple, array.array)):
+    if hasattr(value, '__dataclass_fields__'):
+        return {f: as_plain(getattr(value, f)) for f in value.__dataclass_fields__
+                if f != '__msgtype__'}
+    if isinstance(value, (list, tuple, array.array, np.ndarray)):
         return [as_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
     return value
