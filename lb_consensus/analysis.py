@@ -1229,10 +1229,14 @@ def summary_rows(result: dict[str, Any]) -> list[tuple[str, str, str]]:
                      _never(meas, True, run.ticks)))
     dn = nom.get('distance', {})
     de = estd.get('distance', {})
+    # Theorems 2-4 bound E max_t ||x_t - xbar(tau_t)||^2 by C1 e^{C2 tau} alpha with
+    # constants the paper does not give: the prediction is 'small, of order alpha'
     rows.append(('max_t ||x_t - xbar(tau_t)||^2 (nominal / estimated model)',
-                 '0 (averaged = mean path)',
-                 f'{_f(dn.get("max"), ".4g")} / {_f(de.get("max"), ".4g")} '
-                 f'({dn.get("trend", "?")})'))
+                 'O(alpha) (Thm. 4; C1, C2 not given)',
+                 f'{_f(dn.get("max"), ".4g")} / {_f(de.get("max"), ".4g")} at tick '
+                 f'{dn.get("tick_of_max", "?")} ({dn.get("trend", "?")})'))
+    rows.append(('||x_t - xbar(tau_t)||^2 at the last tick (nominal / estimated)',
+                 'O(alpha)', f'{_f(dn.get("final"), ".4g")} / {_f(de.get("final"), ".4g")}'))
     d = est['delays']
     if d.get('p_k'):
         rows.append(('delay p_k', _list(d['nominal']), _list(d['p_k'])))
