@@ -1235,7 +1235,7 @@ def summary_rows(result: dict[str, Any]) -> list[tuple[str, str, str]]:
                  'O(alpha) (Thm. 4; C1, C2 not given)',
                  f'{_f(dn.get("max"), ".4g")} / {_f(de.get("max"), ".4g")} at tick '
                  f'{dn.get("tick_of_max", "?")} ({dn.get("trend", "?")})'))
-    rows.append(('||x_t - xbar(tau_t)||^2 at the last tick (nominal / estimated)',
+    rows.append(('last tick ||x_t - xbar(tau_t)||^2 (nominal / estimated)',
                  'O(alpha)', f'{_f(dn.get("final"), ".4g")} / {_f(de.get("final"), ".4g")}'))
     d = est['delays']
     if d.get('p_k'):
