@@ -124,6 +124,21 @@ class AgentQueue:
         taken.reverse()
         return taken
 
+    def snapshot(self) -> dict:
+        """The queue as plain data (jobs head first, the head's remaining work)."""
+        return {'jobs': [list(j) for j in self._jobs], 'head_remaining': self.head_remaining,
+                'work': self.work, 'moved': [[k, v] for k, v in self._moved_tick.items()]}
+
+    @classmethod
+    def from_snapshot(cls, snap: dict) -> AgentQueue:
+        q = cls()
+        q._jobs = deque(JobRecord(int(i), float(c), int(ns), int(t))
+                        for i, c, ns, t in snap['jobs'])
+        q.head_remaining = float(snap['head_remaining'])
+        q.work = float(snap['work'])
+        q._moved_tick = {int(k): int(v) for k, v in snap['moved']}
+        return q
+
     def put_back(self, jobs: list[JobRecord], tick: int) -> None:
         """Append jobs (received, or returned from a refused transfer), marked as moved now."""
         self.add(jobs)
@@ -284,6 +299,43 @@ class AgentCore:
             'measurements_used', 'measurements_refused', 'measurements_stale',
             'topology_missing', 'work_clipped'), 0)
         self.work = dict.fromkeys(('arrived', 'completed', 'sent', 'received'), 0.0)
+
+    # -- durability: everything a restarted agent needs, as plain data ----------------------
+
+    def snapshot(self) -> dict:
+        """The agent's state as JSON-able data: queue, pending transfers, what it applied."""
+        return {
+            'version': 1, 'agent_id': self.id, 'mode': self.cfg.mode,
+            'queue': self.queue.snapshot(), 'fluid_q': self.fluid_q,
+            'pending': [[tid, p.receiver, [list(j) for j in p.jobs], p.tick, p.attempt,
+                         p.last_sent] for tid, p in self._pending.items()],
+            'next_tid': self._next_tid,
+            'applied': [[snd, floor, sorted(ids)] for snd, (floor, ids) in
+                        self._applied.items()],
+            'batches': sorted(self._batches), 'counters': dict(self.counters),
+            'work': dict(self.work), 'rng': self.rng.bit_generator.state,
+        }
+
+    def restore(self, snap: dict) -> None:
+        """Take over a snapshot (a restarted agent): jobs, pending transfers, applied ids."""
+        if snap.get('agent_id') != self.id or snap.get('mode') != self.cfg.mode:
+            raise ValueError(f'journal: snapshot of agent {snap.get("agent_id")} in mode '
+                             f'{snap.get("mode")!r}, not agent {self.id} in mode '
+                             f'{self.cfg.mode!r}')
+        self.queue = AgentQueue.from_snapshot(snap['queue'])
+        self.fluid_q = float(snap['fluid_q'])
+        self._pending = {int(tid): _Pending(int(rcv), [JobRecord(int(i), float(c), int(ns),
+                                                                 int(t))
+                                                       for i, c, ns, t in jobs],
+                                            int(tick), int(att), int(last))
+                         for tid, rcv, jobs, tick, att, last in snap['pending']}
+        self._next_tid = int(snap['next_tid'])
+        self._applied = {int(snd): (int(floor), {int(i) for i in ids})
+                         for snd, floor, ids in snap['applied']}
+        self._batches = {int(b) for b in snap['batches']}
+        self.counters.update(snap['counters'])
+        self.work.update(snap['work'])
+        self.rng.bit_generator.state = snap['rng']
 
     # -- what the agent holds ---------------------------------------------------------------
 

@@ -243,3 +243,94 @@ def test_without_redistribution_agents_keep_their_jobs():
     act = a.compute(0)
     assert not act.transfers and not act.requests and act.control == 0.0
     assert a.queue_length == pytest.approx(50 - 2.0)  # only served, p = 2
+
+
+class DurableBus(Bus):
+    """Bus where agents journal at each tick boundary and release acks only after it.
+
+    ``kill`` maps a tick to an agent that crashes after its step and before its commit: its
+    outputs of that tick are lost and it restarts from its last committed snapshot.
+    """
+
+    def __init__(self, scenario, *, kill, **kw):
+        super().__init__(scenario, **kw)
+        self.kill = kill
+        self.committed = {a.id: a.snapshot() for a in self.agents}
+        self.held_acks = {a.id: [] for a in self.agents}
+        self.restarts = 0
+
+    def tick(self, t):
+        states = [a.publish_state(t) for a in self.agents]
+        open_ = self.rng.random(len(self.prob)) < self.prob
+        for a in self.agents:
+            a.on_topology(t, self.src[open_], self.dst[open_])
+        for s, d in zip(self.src, self.dst):
+            self.agents[d].on_load(int(s), int(s), t, states[s],
+                                   self.s.agents.productivity[s], 0)
+        sent, requests, acks = [], [], []
+        for k, a in enumerate(self.agents):
+            act = a.compute(t)
+            if self.kill.get(t) == a.id:
+                # crash before the commit: nothing of this tick leaves, state rolls back
+                fresh = AgentCore(a.cfg)
+                fresh.restore(self.committed[a.id])
+                self.agents[k] = fresh
+                self.held_acks[a.id] = []
+                self.restarts += 1
+                continue
+            self.committed[a.id] = a.snapshot()
+            acks += self.held_acks[a.id]
+            self.held_acks[a.id] = []
+            sent += [(a.id, tr) for tr in act.transfers]
+            requests += [(a.id, g, w) for g, w in act.requests]
+        for sender, tid, receiver, ok in self._lossy(acks):
+            self.agents[sender].on_ack(tid, receiver, ok, t)
+        for sender, tr in self._lossy(sent):
+            ack = self.agents[tr.receiver].on_transfer(sender, tr.receiver, tr.transfer_id,
+                                                       tr.acked_below, list(tr.jobs), t)
+            self.held_acks[tr.receiver].append((sender, tr.transfer_id, tr.receiver,
+                                                ack.accepted))
+        for requester, giver, work in self._lossy(requests):
+            self.agents[giver].on_request(requester, t, work)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10**6), kills=st.lists(st.tuples(st.integers(1, 58),
+                                                            st.integers(0, 5)),
+                                                  min_size=1, max_size=6),
+       drop=st.floats(0, 0.2))
+def test_agents_killed_and_restored_from_the_journal_keep_every_job(seed, kills, drop):
+    raw = copy.deepcopy(SIX)
+    raw['agents']['initial_queue'] = [60, 35, 23, 31, 74, 11]
+    raw['protocol']['mode'] = 'jobs'
+    raw['protocol']['step'] = {'kind': 'constant', 'alpha': 0.3}
+    s = parse_scenario(raw)
+    bus = DurableBus(s, kill=dict(kills), drop=drop, seed=seed)
+    for t in range(60):
+        bus.tick(t)
+        queued, pending, completed = bus.ledger()
+        ids = queued + pending
+        assert len(ids) == len(set(ids)), f'tick {t}: a job is in two places'
+        assert len(ids) + completed == bus.injected, f'tick {t}: a job lost or doubled'
+    assert bus.restarts >= 1
+
+
+def test_snapshot_round_trips_through_the_journal(tmp_path):
+    from lb_consensus.journal import Journal
+
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    bus = Bus(s, mode='jobs')
+    for t in range(20):
+        bus.tick(t)
+    a = bus.agents[1]
+    j = Journal(tmp_path, 1)
+    assert j.load() is None
+    j.commit(19, a.snapshot())
+    j.close()
+    tick, snap = Journal(tmp_path, 1).load()
+    b = AgentCore(a.cfg)
+    b.restore(snap)
+    assert tick == 19 and b.snapshot() == a.snapshot()
+    assert b.queue.ids() == a.queue.ids() and b.pending_transfers() == a.pending_transfers()
+    with pytest.raises(ValueError, match='not agent 2'):
+        AgentCore(AgentConfig.from_scenario(s, 2, mode='jobs')).restore(snap)
