@@ -1,10 +1,11 @@
 """lb-launch: run a scenario over DDS, one OS process per agent, and record it.
 
 ``lb-launch CONFIG [--duration S] [--bag DIR] [--agents-per-process K] [--mode paper|jobs]
-[--tick-period P] [--no-redistribution]`` starts the agents (``load_agent``; with K > 1,
-``agent_host`` with K agents per process), the ``topology_manager``, the ``job_source``
-and, with ``--bag``, the ``bag_recorder``, each with the command line
-``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed). It waits until every
+[--tick-period P] [--no-redistribution] [--restart]`` starts the agents (``load_agent``;
+with K > 1, ``agent_host`` with K agents per process), the ``topology_manager``, the
+``job_source`` and, with ``--bag``, the ``bag_recorder``, each with the command line
+``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed). With ``--restart`` every
+agent journals its state (``journal_dir``) and one that dies is started again from it. It waits until every
 agent hears its neighbours and the recorder hears everyone, then publishes the RunControl
 that fixes tick 0 half a second ahead: every node ticks at start + t * period on its own
 clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
@@ -59,10 +60,13 @@ class Plan:
 
 
 def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None,
-         bag: Path | None, tick_period: float, redistribution: bool = True) -> Plan:
+         bag: Path | None, tick_period: float, redistribution: bool = True,
+         journal: Path | None = None) -> Plan:
     """The command lines for every process of the run."""
     common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
     agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
+    if journal is not None:
+        agent += ['-p', f'journal_dir:={journal}']
     if mode:
         agent += ['-p', f'mode:={mode}']
     if not redistribution:
@@ -155,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--tick-period', type=float, default=0.1, help='seconds per tick')
     parser.add_argument('--no-redistribution', action='store_true',
                         help='the baseline: agents serve only their own jobs')
+    parser.add_argument('--restart', action='store_true',
+                        help='journal every agent and restart one that crashes')
     parser.add_argument('--discovery-timeout', type=float, default=None,
                         help='seconds to wait for discovery (default 20 + n / 20)')
     args = parser.parse_args(argv)
@@ -180,8 +186,12 @@ def _run(args: argparse.Namespace) -> int:
     bag = args.bag.resolve() if args.bag else None
     logs = (bag.parent / f'{bag.name}.logs') if bag else Path('runs/launch') / scenario.name
     logs.mkdir(parents=True, exist_ok=True)
+    journal = (logs / 'journal').resolve() if args.restart else None
+    if journal is not None and journal.exists():
+        shutil.rmtree(journal)  # a new run: no agent resumes an older run's state
     p = plan(scenario, config, per_process=args.agents_per_process, mode=args.mode, bag=bag,
-             tick_period=args.tick_period, redistribution=not args.no_redistribution)
+             tick_period=args.tick_period, redistribution=not args.no_redistribution,
+             journal=journal)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     print(f'lb-launch: {scenario.name}: {scenario.n} agents, {ticks} ticks of '
           f'{args.tick_period:g} s, mode {args.mode or scenario.protocol.mode}, '
@@ -207,6 +217,7 @@ def _run(args: argparse.Namespace) -> int:
     executor.add_node(node)
     interrupted = False
     failed: list[str] = []
+    restarts: dict[str, int] = {}
     t0 = time.monotonic()
     try:
         for name, cmd in p.commands.items():
@@ -234,6 +245,8 @@ def _run(args: argparse.Namespace) -> int:
         end = time.monotonic() + DISCOVERY_MARGIN_S + ticks * args.tick_period + 15.0
         while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
             executor.spin_once(timeout_sec=0.1)
+            if args.restart:
+                _restart_crashed(procs, agents, p, outs, restarts)
         late = [k for k in agents if procs[k].poll() is None]
         if late:
             failed += [f'{k}: still running after its ticks' for k in late]
@@ -252,6 +265,8 @@ def _run(args: argparse.Namespace) -> int:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+    for name, count in restarts.items():
+        print(f'lb-launch: {name} crashed and was restarted {count} time(s) from its journal')
     for name, proc in procs.items():
         if proc.returncode not in (0, -signal.SIGINT) and not interrupted:
             failed.append(f'{name}: exit code {proc.returncode} (log: {logs / (name + ".log")})')
@@ -263,6 +278,20 @@ def _run(args: argparse.Namespace) -> int:
     for line in failed:
         print(f'lb-launch: FAILED {line}', file=sys.stderr)
     return 130 if interrupted else (1 if failed else 0)
+
+
+def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int]) -> None:
+    """Start again, with the same command (and journal), every agent process that died."""
+    for name in agents:
+        code = procs[name].poll()
+        if code is None or code == 0:
+            continue
+        restarts[name] = restarts.get(name, 0) + 1
+        outs[name].write(f'\n--- lb-launch: exit code {code}; restart {restarts[name]} ---\n')
+        outs[name].flush()
+        print(f'lb-launch: {name} exited with code {code}; restarting it from its journal')
+        procs[name] = subprocess.Popen(p.commands[name], stdout=outs[name],
+                                       stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def _summaries(logs: Path, procs) -> list[dict]:

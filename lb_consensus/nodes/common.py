@@ -98,6 +98,15 @@ class RunClock:
         return cls(stamp_to_ns(msg.start_time), float(msg.tick_period), phases_per_tick,
                    offset_phases)
 
+    def skip_to(self, now_ns: int) -> int:
+        """Start at the phase due now (not phase 0): a restarted node; returns it."""
+        k = math.floor((now_ns - self.start_ns) / self.step_ns - self.offset + 1e-9)
+        self.next = max(self.next, k)
+        if self.next % 2:  # start on a tick's publish phase
+            self.next += 1
+        self.skipped = self.next
+        return self.next
+
     def due_ns(self, phase: int) -> float:
         return self.start_ns + (phase + self.offset) * self.step_ns
 

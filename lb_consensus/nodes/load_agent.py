@@ -35,6 +35,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus import sim
 from lb_consensus.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
+from lb_consensus.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
     run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
@@ -93,6 +94,8 @@ class LoadAgent(Node):
         self.print_summary = self._param('summary', False, 'print a JSON summary at exit', bool)
         redistribution = self._param('redistribution', True, 'apply the protocol (false: the '
                                      'baseline without redistribution)', bool)
+        journal_dir = self._param('journal_dir', '', 'directory of the durable journal '
+                                  '(empty: none); a restarted agent resumes from it', str)
         try:
             if path:
                 self.scenario = load_scenario(path)
@@ -107,6 +110,25 @@ class LoadAgent(Node):
                               if cfg.mode == 'jobs' else (),
                               initial_queue=self.scenario.agents.initial_queue[self.agent_id])
         self._all_links_open = not path  # a parameter-only agent hears its neighbours always
+        # durability: with a journal, acknowledgements and everything a tick produced leave
+        # only after the tick's snapshot is committed (see lb_consensus/journal.py)
+        self.journal = None
+        self.restored_tick: int | None = None
+        self._held: list[tuple[Any, Any]] = []  # (publisher, message) waiting for a commit
+        if journal_dir:
+            try:
+                self.journal = Journal(journal_dir, self.agent_id)
+                last = self.journal.load()
+                if last is not None:
+                    self.restored_tick, snap = last
+                    self.core.restore(snap)
+            except (JournalError, ValueError) as err:
+                raise ParameterError(f'parameter journal_dir: {err}') from None
+            if self.restored_tick is not None:
+                self.get_logger().info(
+                    f'restored from {self.journal.path} at tick {self.restored_tick}: '
+                    f'{len(self.core.queue)} jobs queued, {self.core.pending_count} transfers '
+                    'pending')
 
         self.tick = 0
         self.done = False
@@ -263,6 +285,9 @@ class LoadAgent(Node):
         if msg.ticks:
             self.max_ticks = int(msg.ticks)
         self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period, 2)
+        if self.restored_tick is not None:
+            # a restarted agent goes on from now: the ticks it was down are a gap in the bag
+            self.clock.skip_to(self.get_clock().now().nanoseconds)
         if self._timer is not None:
             self._timer.cancel()
             self._timer = self.create_timer(self._poll_period(), self.on_timer)
@@ -277,7 +302,15 @@ class LoadAgent(Node):
                             receiver=self.agent_id, tick=self.tick, accepted=ack.accepted,
                             job_count=ack.job_count, work=ack.work, reason=ack.reason)
         reply.header.stamp = self.get_clock().now().to_msg()
-        self._publisher(TransferAck, topics.transfer_ack_topic(int(msg.sender))).publish(reply)
+        self._send(self._publisher(TransferAck, topics.transfer_ack_topic(int(msg.sender))),
+                   reply)
+
+    def _send(self, pub, msg) -> None:
+        """Publish now, or, with a journal, after the next commit."""
+        if self.journal is None:
+            pub.publish(msg)
+        else:
+            self._held.append((pub, msg))
 
     def _on_ack(self, msg: TransferAck) -> None:
         self.core.on_ack(int(msg.transfer_id), int(msg.receiver), bool(msg.accepted),
@@ -294,7 +327,7 @@ class LoadAgent(Node):
         ack = ArrivalAck(batch_id=msg.batch_id, agent_id=self.agent_id, tick=self.tick,
                          job_count=len(msg.jobs))
         ack.header.stamp = self.get_clock().now().to_msg()
-        self._pub_arrival_ack.publish(ack)
+        self._send(self._pub_arrival_ack, ack)
 
     # -- the tick ---------------------------------------------------------------------------
 
@@ -361,6 +394,11 @@ class LoadAgent(Node):
                                   [self.agent_id] * len(self.core.cfg.in_links))
         act = self.core.compute(t)
         self._last_step, self._last_control = act.step_size, act.control
+        if self.journal is not None:
+            self.journal.commit(t, self.core.snapshot())
+            held, self._held = self._held, []
+            for pub, msg in held:
+                pub.publish(msg)
         now = self.get_clock().now().to_msg()
         for tr in act.transfers:
             msg = JobTransfer(transfer_id=tr.transfer_id, sender=self.agent_id,

@@ -18,11 +18,13 @@ LOAD_QOS = QoSProfile(
 
 # Jobs, acknowledgements, arrivals and topology: nothing may be dropped by the middleware
 # queue under bursts; exactly-once is still enforced by the application (ids and acks).
+# Transient local: a reader that matches a writer late (the recorder, when an agent was
+# restarted and its writers are new) still gets what was sent; receivers drop duplicates.
 CONTROL_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
-    depth=1000,
+    depth=200,
     reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
 # The launcher's RunControl: one message per run that late joiners (agents, recorder) get.

@@ -32,6 +32,54 @@ def test_launch_then_analyze(ros_env, tmp_path):
     dist = data['compare']['models']['nominal']['distance']['max']
     assert dist is not None and math.isfinite(dist)
     led = data['ledger']
-    if not led['bag_complete']:
-        pytest.xfail(f'recorder missed messages: {led["missing"]["text"][:300]}')
+    # every publisher exists before tick 0 and the launcher waits for the recorder
+    assert led['bag_complete'], led['missing']['text'][:300]
     assert led['balanced'], led['problems'][:5] + led['listed']['lost'][:5]
+
+
+def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
+    import os
+    import signal
+    import time
+
+    bag = tmp_path / 'bag'
+    launch = subprocess.Popen([str(VENV_BIN / 'lb-launch'),
+                               str(REPO / 'config' / 'six_node_arrivals.yaml'), '--mode', 'jobs',
+                               '--duration', '12', '--tick-period', '0.1', '--restart',
+                               '--bag', str(bag)], env=ros_env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    try:
+        victim = None
+        deadline = time.monotonic() + 60
+        while victim is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+            for pid in os.listdir('/proc'):
+                try:
+                    cmd = open(f'/proc/{pid}/cmdline', 'rb').read().split(b'\0')
+                except OSError:
+                    continue
+                if b'__node:=load_agent_2' in cmd and f'bag:={bag}'.encode() not in cmd \
+                        and any(str(tmp_path).encode() in c for c in cmd):
+                    victim = int(pid)
+        assert victim is not None, 'agent 2 never started'
+        # let it tick (discovery is a few seconds), then SIGKILL it mid-run
+        time.sleep(8)
+        os.kill(victim, signal.SIGKILL)
+        out, _ = launch.communicate(timeout=120)
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+            launch.communicate()
+    assert launch.returncode == 0, out[-3000:]
+    assert 'agent_2 exited with code -9; restarting it from its journal' in out
+    from lb_consensus import analysis
+    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.analysis_cli', str(bag),
+                          '--out', str(tmp_path / 'analysis'), '--json'],
+                         capture_output=True, text=True, timeout=120)
+    assert ana.returncode == 0, ana.stderr[-2000:]
+    data = json.loads(ana.stdout)
+    led = data['ledger']
+    assert led['bag_complete'] and led['balanced'], led['problems'][:5]
+    assert 'agent 2' in ana.stderr  # the gap while it was down shows as missing ticks
+    assert analysis is not None
+
