@@ -5,8 +5,10 @@
 with K > 1, ``agent_host`` with K agents per process), the ``topology_manager``, the
 ``job_source`` and, with ``--bag``, the ``bag_recorder``, each with the command line
 ``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed). With ``--restart`` every
-agent journals its state (``journal_dir``) and one that dies is started again from it. It waits until every
-agent hears its neighbours and the recorder hears everyone, then publishes the RunControl
+agent journals its state (``journal_dir``) and one that dies is started again from it;
+``--fault-drop`` / ``--fault-duplicate`` make the agents lose or double incoming transfers,
+requests and acknowledgements. It waits until every agent hears its neighbours and the
+recorder hears everyone, then publishes the RunControl
 that fixes tick 0 half a second ahead: every node ticks at start + t * period on its own
 clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
 stops the rest, closes the bag, prints where it is and a table of the agents, and exits
@@ -61,12 +63,16 @@ class Plan:
 
 def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None,
          bag: Path | None, tick_period: float, redistribution: bool = True,
-         journal: Path | None = None) -> Plan:
+         journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0)) -> Plan:
     """The command lines for every process of the run."""
     common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
     agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
     if journal is not None:
         agent += ['-p', f'journal_dir:={journal}']
+    if faults[0]:
+        agent += ['-p', f'fault_drop:={faults[0]!r}']
+    if faults[1]:
+        agent += ['-p', f'fault_duplicate:={faults[1]!r}']
     if mode:
         agent += ['-p', f'mode:={mode}']
     if not redistribution:
@@ -161,6 +167,10 @@ def main(argv: list[str] | None = None) -> int:
                         help='the baseline: agents serve only their own jobs')
     parser.add_argument('--restart', action='store_true',
                         help='journal every agent and restart one that crashes')
+    parser.add_argument('--fault-drop', type=float, default=0.0, metavar='P',
+                        help='agents drop each transfer, request and ack with probability P')
+    parser.add_argument('--fault-duplicate', type=float, default=0.0, metavar='P',
+                        help='agents send each of them twice with probability P')
     parser.add_argument('--discovery-timeout', type=float, default=None,
                         help='seconds to wait for discovery (default 20 + n / 20)')
     args = parser.parse_args(argv)
@@ -175,6 +185,10 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.config)
     if args.tick_period <= 0 or args.agents_per_process < 1:
         raise LaunchError('--tick-period must be > 0 and --agents-per-process >= 1')
+    for flag, value in (('--fault-drop', args.fault_drop),
+                        ('--fault-duplicate', args.fault_duplicate)):
+        if not 0.0 <= value < 1.0:
+            raise LaunchError(f'{flag}: {value} is not in [0, 1)')
     if args.duration is not None and args.duration <= 0:
         raise LaunchError(f'--duration: {args.duration} is not > 0')
     if args.bag is not None and args.bag.exists():
@@ -191,7 +205,7 @@ def _run(args: argparse.Namespace) -> int:
         shutil.rmtree(journal)  # a new run: no agent resumes an older run's state
     p = plan(scenario, config, per_process=args.agents_per_process, mode=args.mode, bag=bag,
              tick_period=args.tick_period, redistribution=not args.no_redistribution,
-             journal=journal)
+             journal=journal, faults=(args.fault_drop, args.fault_duplicate))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     print(f'lb-launch: {scenario.name}: {scenario.n} agents, {ticks} ticks of '
           f'{args.tick_period:g} s, mode {args.mode or scenario.protocol.mode}, '

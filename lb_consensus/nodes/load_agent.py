@@ -96,6 +96,17 @@ class LoadAgent(Node):
                                      'baseline without redistribution)', bool)
         journal_dir = self._param('journal_dir', '', 'directory of the durable journal '
                                   '(empty: none); a restarted agent resumes from it', str)
+        # injected faults on the exactly-once messages it receives (no netem here)
+        self.fault_drop = self._param('fault_drop', 0.0, 'probability to lose an incoming '
+                                      'transfer, request, acknowledgement or arrival', float)
+        self.fault_duplicate = self._param('fault_duplicate', 0.0, 'probability to take one '
+                                           'twice', float)
+        for name, value in (('fault_drop', self.fault_drop),
+                            ('fault_duplicate', self.fault_duplicate)):
+            if value >= 1.0:
+                raise ParameterError(f'parameter {name}: {value!r} is not in [0, 1)')
+        self._fault_rng = np.random.default_rng([self.agent_id, 4242])
+        self.faults = {'dropped': 0, 'duplicated': 0}
         try:
             if path:
                 self.scenario = load_scenario(path)
@@ -159,15 +170,15 @@ class LoadAgent(Node):
         for j in sorted(self._ring):
             self._subscribe_load(j)
         if jobs:
-            self.create_subscription(JobTransfer, topics.transfer_topic(i), self._on_transfer,
-                                     CONTROL_QOS)
-            self.create_subscription(TransferAck, topics.transfer_ack_topic(i), self._on_ack,
-                                     CONTROL_QOS)
+            self.create_subscription(JobTransfer, topics.transfer_topic(i),
+                                     self._faulty(self._on_transfer), CONTROL_QOS)
+            self.create_subscription(TransferAck, topics.transfer_ack_topic(i),
+                                     self._faulty(self._on_ack), CONTROL_QOS)
             self.create_subscription(TransferRequest, topics.request_topic(i),
-                                     self._on_request, CONTROL_QOS)
+                                     self._faulty(self._on_request), CONTROL_QOS)
         if arrivals:
-            self.create_subscription(JobArrivals, topics.arrivals_topic(i), self._on_arrivals,
-                                     CONTROL_QOS)
+            self.create_subscription(JobArrivals, topics.arrivals_topic(i),
+                                     self._faulty(self._on_arrivals), CONTROL_QOS)
         if jobs and self.scenario.links.kind == 'list':
             # every publisher before tick 0, so that a recorder (and the receivers) match
             # them before the first transfer: nothing sent is missing from a bag
@@ -308,9 +319,28 @@ class LoadAgent(Node):
     def _send(self, pub, msg) -> None:
         """Publish now, or, with a journal, after the next commit."""
         if self.journal is None:
-            pub.publish(msg)
+            self._emit(pub, msg)
         else:
             self._held.append((pub, msg))
+
+    def _emit(self, pub, msg) -> None:
+        pub.publish(msg)
+
+    def _faulty(self, callback):
+        """The callback with the injected faults: a message is lost or taken twice on the
+        way in (so a recorder still sees everything that was sent)."""
+        if not (self.fault_drop or self.fault_duplicate):
+            return callback
+
+        def wrapped(msg) -> None:
+            if self.fault_drop and self._fault_rng.random() < self.fault_drop:
+                self.faults['dropped'] += 1
+                return
+            callback(msg)
+            if self.fault_duplicate and self._fault_rng.random() < self.fault_duplicate:
+                self.faults['duplicated'] += 1
+                callback(msg)
+        return wrapped
 
     def _on_ack(self, msg: TransferAck) -> None:
         self.core.on_ack(int(msg.transfer_id), int(msg.receiver), bool(msg.accepted),
@@ -398,18 +428,18 @@ class LoadAgent(Node):
             self.journal.commit(t, self.core.snapshot())
             held, self._held = self._held, []
             for pub, msg in held:
-                pub.publish(msg)
+                self._emit(pub, msg)
         now = self.get_clock().now().to_msg()
         for tr in act.transfers:
             msg = JobTransfer(transfer_id=tr.transfer_id, sender=self.agent_id,
                               receiver=tr.receiver, tick=tr.tick, attempt=tr.attempt,
                               acked_below=tr.acked_below, jobs=jobs_to_msg(tr.jobs))
             msg.header.stamp = now
-            self._publisher(JobTransfer, topics.transfer_topic(tr.receiver)).publish(msg)
+            self._emit(self._publisher(JobTransfer, topics.transfer_topic(tr.receiver)), msg)
         for giver, work in act.requests:
             msg = TransferRequest(requester=self.agent_id, giver=giver, tick=t, work=work)
             msg.header.stamp = now
-            self._publisher(TransferRequest, topics.request_topic(giver)).publish(msg)
+            self._emit(self._publisher(TransferRequest, topics.request_topic(giver)), msg)
         if act.completed and self._pub_done is not None:
             msg = JobsCompleted(agent_id=self.agent_id, tick=t, job_ids=act.completed)
             msg.header.stamp = now
@@ -445,7 +475,7 @@ class LoadAgent(Node):
                 'queue': self.core.queue_length, 'mode': self.mode,
                 'late_phases': self.clock.missed if self.clock else 0,
                 'max_late_ms': round(self.clock.max_late_ms, 2) if self.clock else None,
-                'counters': self.core.counters,
+                'counters': self.core.counters, 'faults': self.faults,
                 'pending_jobs': len(self.core.pending_jobs()), 'heard': heard}
 
 

@@ -83,3 +83,24 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
     assert 'agent 2' in ana.stderr  # the gap while it was down shows as missing ticks
     assert analysis is not None
 
+
+
+def test_lost_and_duplicated_transfers_and_acks_still_exactly_once(ros_env, tmp_path):
+    bag = tmp_path / 'bag'
+    proc = subprocess.run([str(VENV_BIN / 'lb-launch'),
+                           str(REPO / 'config' / 'six_node_arrivals.yaml'), '--mode', 'jobs',
+                           '--duration', '8', '--fault-drop', '0.3', '--fault-duplicate',
+                           '0.3', '--bag', str(bag)],
+                          env=ros_env, capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    summaries = json.loads((tmp_path / 'bag.logs' / 'summaries.json').read_text())
+    agents = [s for s in summaries if 'agent' in s]
+    assert sum(s['faults']['dropped'] for s in agents) > 20
+    assert sum(s['faults']['duplicated'] for s in agents) > 20
+    assert sum(s['counters']['duplicates'] for s in agents) > 0  # the dedupe did work
+    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.analysis_cli', str(bag),
+                          '--out', str(tmp_path / 'analysis'), '--json'],
+                         capture_output=True, text=True, timeout=120)
+    assert ana.returncode == 0, ana.stderr[-2000:]
+    led = json.loads(ana.stdout)['ledger']
+    assert led['bag_complete'] and led['balanced'], led['problems'][:5]
