@@ -42,6 +42,9 @@ import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import emit  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 
@@ -911,11 +914,7 @@ def main(argv: list[str] | None = None) -> int:
         'churn': churn,
         'bench_wall_s': round(time.monotonic() - t0, 1),
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + '\n')
+    emit(report, args.out)
     return 0
 
 

@@ -34,6 +34,9 @@ sys.path.insert(0, str(REPO))
 from lb_consensus.scenario import Arrivals, load_scenario  # noqa: E402
 from lb_consensus.sim import reference_fluid, simulate  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import emit  # noqa: E402
+
 FLUID_TARGET = 20e6  # agent-ticks per second
 JOBS_WALL_TARGET = 30.0  # seconds per case
 JOBS_RSS_TARGET = 2048.0  # MiB per case
@@ -163,11 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         'pass': bool(fluid['pass'] and all(c.get('pass') for c in jobs)),
         'bench_wall_s': round(time.perf_counter() - t0, 2),
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + '\n')
+    emit(report, args.out)
     return 0
 
 

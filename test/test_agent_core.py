@@ -53,7 +53,8 @@ class Bus:
                 out.append(item)
         return out
 
-    def tick(self, t):
+    def observe(self, t):
+        """Phase 1 of tick t: states, the topology, measurements and new jobs delivered."""
         states = [a.publish_state(t) for a in self.agents]
         open_ = self.rng.random(len(self.prob)) < self.prob
         for a in self.agents:
@@ -66,6 +67,9 @@ class Bus:
             job = JobRecord(int(self.offset + k), float(self.arrivals.complexities[k]), 0, t)
             self.agents[self.arrivals.agents[k]].on_arrivals(int(self.offset + k), [job])
             self.injected += 1
+
+    def tick(self, t):
+        self.observe(t)
         sent, requests = [], []
         for a in self.agents:
             act = a.compute(t)
@@ -260,13 +264,7 @@ class DurableBus(Bus):
         self.restarts = 0
 
     def tick(self, t):
-        states = [a.publish_state(t) for a in self.agents]
-        open_ = self.rng.random(len(self.prob)) < self.prob
-        for a in self.agents:
-            a.on_topology(t, self.src[open_], self.dst[open_])
-        for s, d in zip(self.src, self.dst):
-            self.agents[d].on_load(int(s), int(s), t, states[s],
-                                   self.s.agents.productivity[s], 0)
+        self.observe(t)
         sent, requests, acks = [], [], []
         for k, a in enumerate(self.agents):
             act = a.compute(t)
