@@ -25,13 +25,12 @@ import importlib
 import sys
 import time
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.bags import BagError, BagWriter, INTERFACE_PACKAGE, make_qos
+from lb_consensus.nodes.common import ParameterError, run_node
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS
 
 __all__ = ['BagRecorder', 'ParameterError', 'RECORDED_PACKAGES', 'main']
@@ -42,10 +41,6 @@ RECORDED_PACKAGES = (INTERFACE_PACKAGE, 'std_msgs')
 # part in QoS matching, so a deeper queue changes nothing for the publishers.
 MIN_DEPTH = 1000
 _PERIODIC_SUFFIXES = ('/load', '/delay', '/completed')  # lb/agent_<i>/{load,delay,completed}
-
-
-class ParameterError(ValueError):
-    """A node parameter has a value the node cannot run with."""
 
 
 def _qos_to_bag(profile: QoSProfile):
@@ -197,25 +192,9 @@ class BagRecorder(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = BagRecorder()
-        # Not rclpy.experimental.EventsExecutor: in rclpy 7.1.6 its spin() ignores SIGINT and
-        # SIGTERM (measured: the process has to be killed), so the bag would never be closed.
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-        return 0
-    except ParameterError as err:
-        print(f'bag_recorder: {err}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # run_node spins a SingleThreadedExecutor: rclpy 7.1.6's EventsExecutor ignores SIGINT
+    # and SIGTERM (measured: the process had to be killed), and the bag must be closed
+    return run_node('bag_recorder', BagRecorder, args=args)
 
 
 if __name__ == '__main__':
