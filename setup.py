@@ -37,6 +37,7 @@ setup(
             'lb-theory = lb_consensus.theory_cli:main',
             'lb-sim = lb_consensus.sim_cli:main',
             'lb-launch = lb_consensus.launch:main',
+            'lb-faults = lb_consensus.faults:main',
             'lb-paper = lb_consensus.paper:main',
             'lb-bag = lb_consensus.bags:main',
             'lb-analyze = lb_consensus.analysis_cli:main',

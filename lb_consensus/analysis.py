@@ -197,6 +197,8 @@ def load_run(path: str | Path) -> Run:
     done = _arrays({'agent': 'q', 'tick': 'q', 'id': 'q', 'stamp_ns': 'q'})
     dl = _arrays({'agent': 'q', 'tick': 'q', 'neighbor': 'q', 'delay': 'q'})
     seen_batches: set[int] = set()
+    seen_topo: set[int] = set()  # every host's topology manager draws the same links
+    seen_done: set[tuple[int, int]] = set()  # a restarted agent resends its last completions
     seen_transfers: dict[tuple[int, int], int] = {}
     control: Any = None
     control_count = 0
@@ -227,12 +229,18 @@ def load_run(path: str | Path) -> Run:
                 dl['neighbor'].extend(np.asarray(m.neighbors, dtype=np.int64).tolist())
                 dl['delay'].extend(np.asarray(m.delay_ticks, dtype=np.int64).tolist())
             elif kind == 'TopologyUpdate':
+                if m.tick in seen_topo:
+                    continue
+                seen_topo.add(int(m.tick))
                 k = len(m.source_agents)
                 topo_ticks.append(m.tick)
                 topo['tick'].extend([m.tick] * k)
                 topo['src'].extend(np.asarray(m.source_agents, dtype=np.int64).tolist())
                 topo['dst'].extend(np.asarray(m.target_agents, dtype=np.int64).tolist())
             elif kind == 'JobsCompleted':
+                if (m.agent_id, m.tick) in seen_done:
+                    continue
+                seen_done.add((int(m.agent_id), int(m.tick)))
                 ids = np.asarray(m.job_ids, dtype=np.int64).tolist()
                 k = len(ids)
                 done['agent'].extend([m.agent_id] * k)
@@ -605,9 +613,14 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
         ev_stamp.append(TR['recv_ns'])
         ev_kind.append(np.zeros(len(TR['sender']), dtype=np.int64))
         ev_row.append(np.arange(len(TR['sender'])))
+    # an acceptance happens after its transfer was sent, whatever the receiver's tick says
+    # (a late receiver's tick lags the sender's)
+    sent_tick = np.array([TR['tick'][tr_pos[k]] if k in tr_pos else -1
+                          for k in akey.tolist()], dtype=np.int64)
+    acc_tick = np.maximum(first['tick'], sent_tick) if len(first['sender']) else first['tick']
     if len(first['sender']):
         m = len(first['sender'])
-        ev_tick.append(first['tick'])
+        ev_tick.append(acc_tick)
         ev_ord.append(np.ones(m, dtype=np.int64))
         ev_stamp.append(first['stamp_ns'])
         ev_kind.append(np.ones(m, dtype=np.int64))
@@ -638,6 +651,31 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
         tick_s = tick_a[order]
         tr_recv = TR['receiver']
         tr_send = TR['sender']
+        done_acks: set[int] = set()
+
+        def accept(row: int) -> None:
+            done_acks.add(row)
+            r = tr_pos.get(int(akey[row]))
+            for j in jobs_of.get(r, ()) if r is not None else ():
+                k = index.get(j)
+                if k is not None:
+                    holder[k] = int(tr_recv[r])
+                    in_flight[k] = -1
+
+        # (job, receiver) -> its accepted transfers: an agent that took a job in and sent
+        # it on (or completed it) within one tick, or whose tick lags, has events in an
+        # order the ticks do not show; its acceptance comes first
+        accepted_into: dict[tuple[int, int], list[int]] = {}
+        for row in np.flatnonzero(first['accepted'] == 1).tolist():
+            r = tr_pos.get(int(akey[row]))
+            for j in jobs_of.get(r, ()) if r is not None else ():
+                accepted_into.setdefault((j, int(tr_recv[r])), []).append(row)
+
+        def early(j: int, agent: int) -> None:
+            for row in accepted_into.get((j, agent), ()):
+                if row not in done_acks:
+                    accept(row)
+                    return
         for kind, row, t in zip(kind_a.tolist(), row_a.tolist(), tick_s.tolist()):
             if kind == 0:      # a transfer sent: its jobs leave the sender's queue
                 s = int(tr_send[row])
@@ -647,6 +685,8 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
                         note('from_nowhere', f'job {j}: in transfer {int(TR["transfer_id"][row])}'
                              f' of agent {s} at tick {t}, but it never arrived')
                         continue
+                    if holder[k] != s:
+                        early(j, s)
                     if holder[k] != s or completed[k]:
                         note('moved_by_non_holder',
                              f'job {j}: sent by agent {s} at tick {t}, held by agent '
@@ -654,15 +694,8 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
                                                     else ''))
                     in_flight[k] = row
             elif kind == 1:    # the first accepted ack: the jobs are in the receiver's queue
-                r = tr_pos.get(int(akey[row]))
-                if r is None:
-                    continue
-                for j in jobs_of.get(r, ()):
-                    k = index.get(j)
-                    if k is None:
-                        continue
-                    holder[k] = int(tr_recv[r])
-                    in_flight[k] = -1
+                if row not in done_acks:
+                    accept(row)
             else:              # a completion
                 a, j = int(C['agent'][row]), int(C['id'][row])
                 k = index.get(j)
@@ -670,6 +703,8 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
                     note('from_nowhere', f'job {j}: completed by agent {a} at tick {t}, but '
                          'it never arrived')
                     continue
+                if holder[k] != a or in_flight[k] >= 0:
+                    early(j, a)
                 completed[k] += 1
                 if completed[k] > 1:
                     note('double_completion', f'job {j}: completed again by agent {a} at tick '

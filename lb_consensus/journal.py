@@ -1,11 +1,13 @@
-"""A durable journal of one agent's state: sqlite, one fsync'd commit per tick boundary.
+"""A durable journal of one node's state: sqlite, one fsync'd commit per tick boundary.
 
 The LoadAgent writes ``AgentCore.snapshot()`` here at every tick boundary *before* it
 publishes what the tick produced (transfers, acknowledgements, completions). So whatever
 another agent has seen from this one is in the journal, and an agent killed with SIGKILL
 and restarted from it applies nothing twice and loses nothing: transfers it had sent are
 pending again and are resent (the receivers apply each id once), transfers it had applied
-but not acknowledged are not in the journal, so their senders resend them.
+but not acknowledged are not in the journal, so their senders resend them. The tick's
+completions also go into the snapshot (``outbox``): a restarted agent reports them again,
+in case it died between the commit and the JobsCompleted (one report per agent and tick).
 """
 
 from __future__ import annotations
@@ -22,10 +24,15 @@ class JournalError(RuntimeError):
 
 
 class Journal:
-    """The newest committed snapshot of one agent (older ones are replaced)."""
+    """The newest committed snapshot of one node (older ones are replaced).
 
-    def __init__(self, directory: str | Path, agent_id: int) -> None:
-        self.path = Path(directory) / f'agent_{agent_id}.sqlite'
+    ``name``: an agent id (the file is ``agent_<id>.sqlite``) or a node name (the job
+    source journals as ``job_source.sqlite``).
+    """
+
+    def __init__(self, directory: str | Path, name: int | str) -> None:
+        stem = f'agent_{name}' if isinstance(name, int) else name
+        self.path = Path(directory) / f'{stem}.sqlite'
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(self.path, isolation_level=None)

@@ -1,13 +1,18 @@
 """lb-launch: run a scenario over DDS, one OS process per agent, and record it.
 
 ``lb-launch CONFIG [--duration S] [--bag DIR] [--agents-per-process K] [--mode paper|jobs]
-[--tick-period P] [--no-redistribution] [--restart]`` starts the agents (``load_agent``;
-with K > 1, ``agent_host`` with K agents per process), the ``topology_manager``, the
-``job_source`` and, with ``--bag``, the ``bag_recorder``, each with the command line
-``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed). With ``--restart`` every
-agent journals its state (``journal_dir``) and one that dies is started again from it;
-``--fault-drop`` / ``--fault-duplicate`` make the agents lose or double incoming transfers,
-requests and acknowledgements. It waits until every agent hears its neighbours and the
+[--tick-period P] [--no-redistribution] [--restart] [--kill NAME@S] [--agents LO-HI
+[--hosts H | --secondary]]`` starts the agents (``load_agent``; with K > 1, ``agent_host``
+with K agents per process), the ``topology_manager``, the ``job_source`` and, with ``--bag``,
+the ``bag_recorder``, each with the command line ``ros2 run lb_consensus <exe> --ros-args ...``
+would use (printed). With ``--restart`` every agent and the job source journal their state
+(``journal_dir``) and one that dies is started again from it; ``--kill NAME@S`` SIGKILLs
+child NAME S seconds after tick 0 (a crash on purpose); ``--fault-drop`` /
+``--fault-duplicate`` make the agents lose or double incoming transfers, requests and
+acknowledgements. Several hosts: each runs one launcher with its share of the agents
+(``--agents``) and its own topology manager (they all draw the same links from the seed);
+the primary also runs the job source and starts the run, the others (``--secondary``) wait
+for its RunControl. It waits until every agent hears its neighbours and the
 recorder hears everyone, then publishes the RunControl
 that fixes tick 0 half a second ahead: every node ticks at start + t * period on its own
 clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
@@ -61,10 +66,34 @@ class Plan:
         self.commands[name] = cmd
 
 
+def parse_agents(text: str, n: int) -> list[int]:
+    """'3-5' or '0,2,4-5' -> the agent ids, each in 0..n-1 (LaunchError otherwise)."""
+    ids: list[int] = []
+    for part in text.split(','):
+        lo, sep, hi = part.strip().partition('-')
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise LaunchError(f'--agents: {text!r} is not a list of agent ids like 0-2,5')
+        ids.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    if not ids or len(set(ids)) != len(ids) or max(ids) >= n:
+        raise LaunchError(f'--agents: {text!r} must name distinct agents of 0..{n - 1}')
+    return sorted(ids)
+
+
+def _ranges(ids: list[int]) -> list[tuple[int, int]]:
+    out: list[tuple[int, int]] = []
+    for i in ids:
+        if out and out[-1][1] == i - 1:
+            out[-1] = (out[-1][0], i)
+        else:
+            out.append((i, i))
+    return out
+
+
 def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None,
          bag: Path | None, tick_period: float, redistribution: bool = True,
-         journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0)) -> Plan:
-    """The command lines for every process of the run."""
+         journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0),
+         agents: list[int] | None = None, job_source: bool = True) -> Plan:
+    """The command lines for every process of the run (of this host: ``agents``)."""
     common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
     agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
     if journal is not None:
@@ -78,18 +107,21 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     if not redistribution:
         agent += ['-p', 'redistribution:=false']
     p = Plan()
-    n = scenario.n
+    ids = list(range(scenario.n)) if agents is None else agents
     if per_process <= 1:
-        for i in range(n):
+        for i in ids:
             p.add(f'agent_{i}', [executable('load_agent'), '--ros-args', '-r',
                                  f'__node:=load_agent_{i}', '-p', f'agent_id:={i}', *agent])
     else:
-        for lo in range(0, n, per_process):
-            hi = min(lo + per_process, n) - 1
-            p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
-                                        '--executor', 'events', '--ros-args', *agent])
+        for first, last in _ranges(ids):
+            for lo in range(first, last + 1, per_process):
+                hi = min(lo + per_process - 1, last)
+                p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
+                                            '--executor', 'events', '--ros-args', *agent])
     p.add('topology_manager', [executable('topology_manager'), '--ros-args', *common])
-    p.add('job_source', [executable('job_source'), '--ros-args', *common])
+    if job_source:
+        source = common + (['-p', f'journal_dir:={journal}'] if journal is not None else [])
+        p.add('job_source', [executable('job_source'), '--ros-args', *source])
     if bag is not None:
         p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', '-p', f'bag:={bag}'])
     return p
@@ -113,6 +145,13 @@ def _stop(procs: dict[str, subprocess.Popen], names: list[str], timeout: float) 
             time.sleep(0.05)
 
 
+def _wait_exit(proc: subprocess.Popen, timeout: float) -> None:
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pass
+
+
 def _recorder_hears_all(node) -> bool:
     """Whether the bag recorder subscribes to every lb topic that has a publisher."""
     for name, _ in node.get_topic_names_and_types():
@@ -127,8 +166,10 @@ def _recorder_hears_all(node) -> bool:
 
 
 def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
-                        expected_control: int, timeout: float, procs) -> None:
-    """Until every agent's load topic has its readers, and every node reads lb/control."""
+                        expected_control: int, timeout: float, procs,
+                        managers: int = 1) -> None:
+    """Until every agent's load topic has its readers (on every host), every node here reads
+    lb/control, and each host's topology manager publishes."""
     from lb_consensus import topics
 
     src, dst, _ = scenario.links.edge_arrays(scenario.n)
@@ -142,7 +183,8 @@ def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
         if failed:
             raise LaunchError(f'{failed[0]} exited with code {procs[failed[0]].returncode} '
                               'before the start; see its log')
-        if node.count_subscribers(topics.CONTROL_TOPIC) < expected_control:
+        if node.count_subscribers(topics.CONTROL_TOPIC) < expected_control or \
+                node.count_publishers(topics.TOPOLOGY_TOPIC) < managers:
             continue
         if not all(node.count_subscribers(topics.load_topic(i)) >= readers[i] + int(recorder)
                    for i in range(scenario.n)):
@@ -166,7 +208,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--no-redistribution', action='store_true',
                         help='the baseline: agents serve only their own jobs')
     parser.add_argument('--restart', action='store_true',
-                        help='journal every agent and restart one that crashes')
+                        help='journal every agent and the job source; restart one that dies')
+    parser.add_argument('--journal', action='store_true',
+                        help='journal every agent and the job source (without restarting)')
+    parser.add_argument('--kill', action='append', default=[], metavar='NAME@S',
+                        help='SIGKILL child NAME (agent_2, agents_0-2, job_source, ...) S '
+                        'seconds after tick 0; may repeat')
+    parser.add_argument('--agents', metavar='LO-HI',
+                        help="this host's agents (several hosts: one launcher per host)")
+    parser.add_argument('--hosts', type=int, default=1, metavar='H',
+                        help='hosts in the run (the primary waits for all their topology '
+                        'managers)')
+    parser.add_argument('--secondary', action='store_true',
+                        help='not the primary host: no job source; wait for its start')
     parser.add_argument('--fault-drop', type=float, default=0.0, metavar='P',
                         help='agents drop each transfer, request and ack with probability P')
     parser.add_argument('--fault-duplicate', type=float, default=0.0, metavar='P',
@@ -181,6 +235,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def _parse_kills(specs: list[str], names) -> list[tuple[float, str]]:
+    out = []
+    for spec in specs:
+        name, sep, at = spec.rpartition('@')
+        try:
+            when = float(at)
+        except ValueError:
+            when = -1.0
+        if not sep or name not in names or not when >= 0:
+            raise LaunchError(f'--kill: {spec!r} is not NAME@SECONDS with NAME one of '
+                              f'{", ".join(names)} and SECONDS >= 0')
+        out.append((when, name))
+    return sorted(out)
+
+
 def _run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.config)
     if args.tick_period <= 0 or args.agents_per_process < 1:
@@ -193,6 +262,11 @@ def _run(args: argparse.Namespace) -> int:
         raise LaunchError(f'--duration: {args.duration} is not > 0')
     if args.bag is not None and args.bag.exists():
         raise LaunchError(f'--bag: {args.bag} exists already; give a new directory')
+    if args.hosts < 1 or (args.secondary and args.hosts != 1):
+        raise LaunchError(f'--hosts: {args.hosts} must be >= 1, and only on the primary')
+    if (args.secondary or args.hosts > 1) and not args.agents:
+        raise LaunchError('--secondary and --hosts need --agents (this host\'s share)')
+    share = parse_agents(args.agents, scenario.n) if args.agents else None
     ticks = scenario.ticks
     if args.duration is not None:
         ticks = max(1, int(args.duration / args.tick_period))
@@ -200,14 +274,19 @@ def _run(args: argparse.Namespace) -> int:
     bag = args.bag.resolve() if args.bag else None
     logs = (bag.parent / f'{bag.name}.logs') if bag else Path('runs/launch') / scenario.name
     logs.mkdir(parents=True, exist_ok=True)
-    journal = (logs / 'journal').resolve() if args.restart else None
+    journal = (logs / 'journal').resolve() if args.restart or args.journal else None
     if journal is not None and journal.exists():
         shutil.rmtree(journal)  # a new run: no agent resumes an older run's state
     p = plan(scenario, config, per_process=args.agents_per_process, mode=args.mode, bag=bag,
              tick_period=args.tick_period, redistribution=not args.no_redistribution,
-             journal=journal, faults=(args.fault_drop, args.fault_duplicate))
+             journal=journal, faults=(args.fault_drop, args.fault_duplicate), agents=share,
+             job_source=not args.secondary)
+    kills = _parse_kills(args.kill, list(p.commands))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    print(f'lb-launch: {scenario.name}: {scenario.n} agents, {ticks} ticks of '
+    role = ' (secondary)' if args.secondary else (f' (primary of {args.hosts} hosts)'
+                                                  if args.hosts > 1 else '')
+    mine = f', agents {args.agents} here' if share is not None else ''
+    print(f'lb-launch: {scenario.name}: {scenario.n} agents{mine}{role}, {ticks} ticks of '
           f'{args.tick_period:g} s, mode {args.mode or scenario.protocol.mode}, '
           f'ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; logs in {logs}')
     for cmd in p.commands.values():
@@ -232,6 +311,7 @@ def _run(args: argparse.Namespace) -> int:
     interrupted = False
     failed: list[str] = []
     restarts: dict[str, int] = {}
+    killed: list[str] = []
     t0 = time.monotonic()
     try:
         for name, cmd in p.commands.items():
@@ -239,28 +319,48 @@ def _run(args: argparse.Namespace) -> int:
             procs[name] = subprocess.Popen(cmd, stdout=outs[name], stderr=subprocess.STDOUT,
                                            start_new_session=True)
         agents = [k for k in procs if k.startswith('agent')]
-        # who reads lb/control: every agent, or the one host of each agent_host process
-        hosts = len([k for k in procs if k.startswith('agents_')])
-        expected = (hosts if hosts else scenario.n) + 2
+        durable = agents + [k for k in procs if k == 'job_source']
         timeout = args.discovery_timeout or 20.0 + scenario.n / 20
-        _wait_for_discovery(node, executor, scenario, recorder=bag is not None,
-                            expected_control=expected, timeout=timeout, procs=procs)
-        discovered = time.monotonic() - t0
-        pub = node.create_publisher(RunControl, topics.CONTROL_TOPIC, RUN_CONTROL_QOS)
-        start_ns = node.get_clock().now().nanoseconds + int(DISCOVERY_MARGIN_S * 1e9)
-        msg = RunControl(start_time=ns_to_stamp(start_ns), tick_period=args.tick_period,
-                         ticks=ticks, scenario_name=scenario.name,
-                         scenario_yaml=scenario.source,
-                         mode=args.mode or scenario.protocol.mode)
-        msg.header.stamp = node.get_clock().now().to_msg()
-        pub.publish(msg)
-        print(f'lb-launch: all {len(procs)} processes discovered in {discovered:.1f} s; '
-              f'tick 0 at +{DISCOVERY_MARGIN_S} s')
-        end = time.monotonic() + DISCOVERY_MARGIN_S + ticks * args.tick_period + 15.0
+        if args.secondary:
+            start_ns, ticks = _wait_for_start(node, executor, RunControl, RUN_CONTROL_QOS,
+                                              timeout=timeout, procs=procs)
+            print(f'lb-launch: the primary started the run; tick 0 at '
+                  f'{(start_ns - node.get_clock().now().nanoseconds) / 1e9:+.1f} s')
+        else:
+            # who reads lb/control: every agent (or the one host of each agent_host process),
+            # the topology manager and the job source here, and at least the topology
+            # manager of each other host
+            hosts = len([k for k in procs if k.startswith('agents_')])
+            here = hosts if hosts else len(agents)
+            expected = here + len(procs) - len(agents) - int(bag is not None) \
+                + (args.hosts - 1)
+            _wait_for_discovery(node, executor, scenario, recorder=bag is not None,
+                                expected_control=expected, managers=args.hosts,
+                                timeout=timeout, procs=procs)
+            discovered = time.monotonic() - t0
+            pub = node.create_publisher(RunControl, topics.CONTROL_TOPIC, RUN_CONTROL_QOS)
+            start_ns = node.get_clock().now().nanoseconds + int(DISCOVERY_MARGIN_S * 1e9)
+            msg = RunControl(start_time=ns_to_stamp(start_ns), tick_period=args.tick_period,
+                             ticks=ticks, scenario_name=scenario.name,
+                             scenario_yaml=scenario.source,
+                             mode=args.mode or scenario.protocol.mode)
+            msg.header.stamp = node.get_clock().now().to_msg()
+            pub.publish(msg)
+            print(f'lb-launch: all {len(procs)} processes discovered in {discovered:.1f} s; '
+                  f'tick 0 at +{DISCOVERY_MARGIN_S} s', flush=True)
+        start_mono = time.monotonic() + (start_ns - node.get_clock().now().nanoseconds) / 1e9
+        end = start_mono + ticks * args.tick_period + 15.0
         while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
             executor.spin_once(timeout_sec=0.1)
+            while kills and time.monotonic() >= start_mono + kills[0][0]:
+                when, name = kills.pop(0)
+                if procs[name].poll() is None:
+                    procs[name].kill()
+                    killed.append(name)
+                    print(f'lb-launch: --kill: SIGKILL {name} at +{when:g} s (tick '
+                          f'{int(when / args.tick_period)})', flush=True)
             if args.restart:
-                _restart_crashed(procs, agents, p, outs, restarts)
+                _restart_crashed(procs, durable, p, outs, restarts)
         late = [k for k in agents if procs[k].poll() is None]
         if late:
             failed += [f'{k}: still running after its ticks' for k in late]
@@ -272,7 +372,8 @@ def _run(args: argparse.Namespace) -> int:
         _stop(procs, [k for k in procs if k.startswith('agent')], 5.0)
         _stop(procs, [k for k in rest if k != 'bag_recorder'], 5.0)
         if 'bag_recorder' in procs:
-            time.sleep(0.5)  # the recorder takes the last messages in flight
+            # it closes the bag by itself once the run is over and the stream is quiet
+            _wait_exit(procs['bag_recorder'], 0.5 if interrupted else 40.0)
             _stop(procs, ['bag_recorder'], 10.0)
         for f in outs.values():
             f.close()
@@ -282,16 +383,42 @@ def _run(args: argparse.Namespace) -> int:
     for name, count in restarts.items():
         print(f'lb-launch: {name} crashed and was restarted {count} time(s) from its journal')
     for name, proc in procs.items():
+        if name in killed and name not in restarts:
+            continue  # killed on purpose and not restarted
         if proc.returncode not in (0, -signal.SIGINT) and not interrupted:
             failed.append(f'{name}: exit code {proc.returncode} (log: {logs / (name + ".log")})')
     summaries = _summaries(logs, procs)
     (logs / 'summaries.json').write_text(json.dumps(summaries, indent=2))
     _print_table(summaries)
+    if journal is not None:
+        print(f'lb-launch: journals in {journal}')
     if bag is not None:
         print(f'lb-launch: bag written to {bag}')
     for line in failed:
         print(f'lb-launch: FAILED {line}', file=sys.stderr)
     return 130 if interrupted else (1 if failed else 0)
+
+
+def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs) -> tuple[int, int]:
+    """A secondary host: the primary's RunControl (its start time in ns, its ticks)."""
+    from lb_consensus import topics
+    from lb_consensus.nodes.common import stamp_to_ns
+
+    got = []
+    sub = node.create_subscription(kind, topics.CONTROL_TOPIC, got.append, qos)
+    deadline = time.monotonic() + timeout + 60.0
+    try:
+        while not got:
+            if time.monotonic() > deadline:
+                raise LaunchError(f'no RunControl from the primary within {timeout + 60:.0f} s')
+            failed = [k for k, p in procs.items() if p.poll() is not None and p.returncode != 0]
+            if failed:
+                raise LaunchError(f'{failed[0]} exited with code {procs[failed[0]].returncode} '
+                                  'before the start; see its log')
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        node.destroy_subscription(sub)
+    return stamp_to_ns(got[0].start_time), int(got[0].ticks)
 
 
 def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int]) -> None:

@@ -102,11 +102,13 @@ class Synth:
 
 
 def write_jobs_run(path: Path, *, ticks: int = 40, drop_completion: int | None = None,
-                   double_completion: int | None = None) -> dict:
+                   double_completion: int | None = None, ack_lag: int = 0) -> dict:
     """A consistent jobs-mode run: three AgentCore driven in process, everything recorded.
 
     ``drop_completion``: leave that job's completion out of the bag (a lost job);
-    ``double_completion``: report that job's completion a second time, by another agent.
+    ``double_completion``: report that job's completion a second time, by another agent;
+    ``ack_lag``: receivers' acknowledgements carry a tick that lags by this much (a late
+    receiver's clock).
     """
     scen = parse_scenario(yaml.safe_load(SCENARIO), source=SCENARIO)
     b = Synth(path)
@@ -169,7 +171,8 @@ def write_jobs_run(path: Path, *, ticks: int = 40, drop_completion: int | None =
                 ack = cores[tr.receiver].on_transfer(i, tr.receiver, tr.transfer_id,
                                                      tr.acked_below, list(tr.jobs), t)
                 b.write(f'/lb/agent_{i}/transfer_ack', 'TransferAck', ns + 100,
-                        transfer_id=tr.transfer_id, sender=i, receiver=tr.receiver, tick=t,
+                        transfer_id=tr.transfer_id, sender=i, receiver=tr.receiver,
+                        tick=max(t - ack_lag, 0),
                         accepted=ack.accepted, job_count=ack.job_count, work=ack.work,
                         reason=ack.reason)
                 cores[i].on_ack(tr.transfer_id, tr.receiver, ack.accepted, t)
@@ -217,6 +220,16 @@ def test_a_consistent_jobs_run_balances(jobs_bag):
     met = analysis.metrics(run)
     so = met['sojourn']
     assert so['completed'] == len(info['completed'])
+
+
+def test_a_late_receivers_ticks_do_not_unbalance_the_ledger(tmp_path):
+    # acks stamped a tick before the transfer was sent: the ledger must order each
+    # acceptance after its send (and before the receiver sends the job on)
+    info = write_jobs_run(tmp_path / 'late', ack_lag=1)
+    led = analysis.ledger(analysis.load_run(tmp_path / 'late'))
+    assert led['transfers']['sent'] > 0
+    assert led['balanced'], led['problems'] + [x for v in led['listed'].values() for x in v]
+    assert led['status']['completed'] == len(info['completed'])
 
 
 def test_lost_job_is_reported_by_id(tmp_path, jobs_bag):

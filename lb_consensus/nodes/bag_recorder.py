@@ -8,7 +8,11 @@ pending chunk goes to the file and metadata.yaml is refreshed, so a SIGKILL lose
 arrived since the last flush; ``lb_consensus.bags.reindex`` makes such a bag readable.
 
 Parameters (read once, at start-up): bag (output directory, must not exist), topics_prefix
-(default '/lb/'), discovery_period (s, > 0, default 0.5), flush_period (s, > 0, default 1.0).
+(default '/lb/'), discovery_period (s, > 0, default 0.5), flush_period (s, > 0, default 1.0),
+stop_after_run (bool, default true: once the run that lb/control announced is over, it keeps
+recording until nothing has arrived for ``quiet_period`` s (default 1.0), at most
+``DRAIN_MAX_S`` more, then closes the bag and exits by itself; so a recorder that fell behind
+under load still takes everything the writers keep for it).
 
 QoS: the history of LOAD_QOS for the periodic load/delay/completed topics and of CONTROL_QOS
 for the others (nodes/qos.py), with a depth of at least MIN_DEPTH; reliable and
@@ -30,8 +34,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.bags import BagError, BagWriter, INTERFACE_PACKAGE, make_qos
-from lb_consensus.nodes.common import ParameterError, run_node
-from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS
+from lb_consensus.nodes.common import ParameterError, run_node, stamp_to_ns
+from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
 
 __all__ = ['BagRecorder', 'ParameterError', 'RECORDED_PACKAGES', 'main']
 
@@ -41,6 +45,7 @@ RECORDED_PACKAGES = (INTERFACE_PACKAGE, 'std_msgs')
 # part in QoS matching, so a deeper queue changes nothing for the publishers.
 MIN_DEPTH = 1000
 _PERIODIC_SUFFIXES = ('/load', '/delay', '/completed')  # lb/agent_<i>/{load,delay,completed}
+DRAIN_MAX_S = 30.0  # after the run, at most this long waiting for the stream to go quiet
 
 
 def _qos_to_bag(profile: QoSProfile):
@@ -69,6 +74,12 @@ class BagRecorder(Node):
             'discovery_period', 0.5, 'seconds between two looks at the ROS graph')
         self.flush_period = self._period_param(
             'flush_period', 1.0, 'seconds between two flushes of the bag to its file')
+        self.quiet_period = self._period_param(
+            'quiet_period', 1.0, 'after the run: seconds without a message before closing')
+        stop_after_run = self.declare_parameter('stop_after_run', True, ParameterDescriptor(
+            description='close the bag and exit once the announced run is over')).value
+        if not isinstance(stop_after_run, bool):
+            raise ParameterError(f'parameter stop_after_run: {stop_after_run!r} is not a bool')
         if not isinstance(bag, str) or not bag:
             raise ParameterError('parameter bag: no output directory given (-p bag:=PATH)')
         if not isinstance(prefix, str) or not prefix.strip('/'):
@@ -87,6 +98,28 @@ class BagRecorder(Node):
         self._discover()
         self._discovery_timer = self.create_timer(self.discovery_period, self._discover)
         self._flush_timer = self.create_timer(self.flush_period, self.flush)
+        self.run_end_ns: int | None = None  # the last tick's end, from lb/control
+        self._last_message_ns = time.monotonic_ns()
+        if stop_after_run:
+            from lb_consensus_msgs.msg import RunControl
+            from lb_consensus import topics
+            self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
+                                     RUN_CONTROL_QOS)
+
+    def _on_control(self, msg) -> None:
+        if self.run_end_ns is None and msg.ticks:
+            # the agents' grace period (3 ticks + 0.5 s) after the last tick
+            self.run_end_ns = stamp_to_ns(msg.start_time) + int(
+                (msg.ticks + 3) * msg.tick_period * 1e9 + 0.5e9)
+
+    @property
+    def done(self) -> bool:
+        """The announced run is over and the stream has been quiet (or drained too long)."""
+        if self.run_end_ns is None:
+            return False
+        over = self.get_clock().now().nanoseconds - self.run_end_ns
+        quiet = time.monotonic_ns() - self._last_message_ns
+        return over > 0 and (quiet > self.quiet_period * 1e9 or over > DRAIN_MAX_S * 1e9)
 
     def _period_param(self, name: str, default: float, text: str) -> float:
         value = self.declare_parameter(
@@ -147,6 +180,7 @@ class BagRecorder(Node):
             # Hot path: no deserialization; the middleware's receive stamp, else now.
             if not self._closed:
                 write(topic, data, info.get('received_timestamp') or time.time_ns())
+                self._last_message_ns = time.monotonic_ns()
 
         self.create_subscription(msg_class, topic, on_message, qos, raw=True)
         self.get_logger().info(f'recording {topic} [{msgtype}]')
@@ -194,7 +228,7 @@ class BagRecorder(Node):
 def main(args: list[str] | None = None) -> int:
     # run_node spins a SingleThreadedExecutor: rclpy 7.1.6's EventsExecutor ignores SIGINT
     # and SIGTERM (measured: the process had to be killed), and the bag must be closed
-    return run_node('bag_recorder', BagRecorder, args=args)
+    return run_node('bag_recorder', BagRecorder, done=lambda node: node.done, args=args)
 
 
 if __name__ == '__main__':

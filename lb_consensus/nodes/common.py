@@ -14,7 +14,9 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor
 
 __all__ = ['ParameterError', 'declare', 'declare_scenario', 'stamp_to_ns', 'ns_to_stamp',
-           'RunClock', 'run_node']
+           'RunClock', 'run_node', 'flush_publishers']
+
+FLUSH_TIMEOUT_S = 5.0  # at exit, how long the reliable readers get to acknowledge the rest
 
 
 class ParameterError(ValueError):
@@ -125,6 +127,28 @@ class RunClock:
         return range(first, k + 1)
 
 
+def flush_publishers(nodes, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+    """Wait until every reliable reader acknowledged what the nodes' publishers sent.
+
+    Called before a node is destroyed: a recorder (or an agent) that fell behind under load
+    still gets what this process published in its last ticks, instead of it vanishing with
+    the writers. True if all were acknowledged within ``timeout_s`` (in all).
+    """
+    from rclpy.duration import Duration
+
+    end = time.monotonic() + timeout_s
+    ok = True
+    for node in nodes:
+        for pub in list(node.publishers):
+            left = end - time.monotonic()
+            try:
+                ok = pub.wait_for_all_acked(Duration(nanoseconds=int(max(left, 0) * 1e9))) \
+                    and ok
+            except Exception:  # a context already shut down (Ctrl-C): nothing to wait for
+                return False
+    return ok
+
+
 def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], bool] = None,
              grace_s: Callable[[Node], float] = lambda node: 0.0,
              at_exit: Callable[[Node], Any] = None, args=None) -> int:
@@ -151,5 +175,6 @@ def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], boo
         if node is not None:
             if at_exit:
                 at_exit(node)
+            flush_publishers([node])
             node.destroy_node()
         rclpy.try_shutdown()

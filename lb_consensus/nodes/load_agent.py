@@ -133,6 +133,8 @@ class LoadAgent(Node):
                 if last is not None:
                     self.restored_tick, snap = last
                     self.core.restore(snap)
+                    # the completions of the last committed tick may not have left: again
+                    self._outbox = snap.get('outbox')
             except (JournalError, ValueError) as err:
                 raise ParameterError(f'parameter journal_dir: {err}') from None
             if self.restored_tick is not None:
@@ -388,8 +390,18 @@ class LoadAgent(Node):
             else:
                 self._compute(phase // 2)
 
+    _outbox = None
+
     def _publish_state(self, t: int) -> None:
         self.tick = t
+        if self._outbox is not None:
+            box, self._outbox = self._outbox, None
+            if box['completed'] and self._pub_done is not None:
+                # receivers (and the analysis) take one JobsCompleted per (agent, tick)
+                msg = JobsCompleted(agent_id=self.agent_id, tick=int(box['tick']),
+                                    job_ids=[int(j) for j in box['completed']])
+                msg.header.stamp = self.get_clock().now().to_msg()
+                self._pub_done.publish(msg)
         core = self.core
         q = core.publish_state(t)
         msg = LoadStamped()
@@ -425,7 +437,9 @@ class LoadAgent(Node):
         act = self.core.compute(t)
         self._last_step, self._last_control = act.step_size, act.control
         if self.journal is not None:
-            self.journal.commit(t, self.core.snapshot())
+            snap = self.core.snapshot()
+            snap['outbox'] = {'tick': t, 'completed': list(act.completed)}
+            self.journal.commit(t, snap)
             held, self._held = self._held, []
             for pub, msg in held:
                 self._emit(pub, msg)

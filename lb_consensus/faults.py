@@ -1,0 +1,452 @@
+"""lb-faults: the fault scenarios over real DDS, each checked job by job (``make faults``).
+
+``lb-faults [CASE ...] [--config F] [--out DIR] [--duration S] [--fault-at T] [--fault-ticks K]
+[--eps E] [--json]`` runs each case as real processes with ``lb-launch`` (the partition: two
+launchers in two network namespaces, ``scripts/netns_hosts.sh``), reads its bag with the
+analysis, and prints one JSON table: per case the jobs injected, completed, queued, in flight,
+held by a dead agent's journal, lost and duplicated (both must be 0), and the ticks from the
+end of the fault back to epsilon-consensus. Cases:
+
+- ``baseline``: no fault (the reference level);
+- ``kill_restart``: agent 3 is SIGKILLed at the fault tick and restarted from its journal;
+- ``kill_no_restart``: agent 3 is SIGKILLed and stays dead; the others keep balancing
+  (consensus is measured among them) and its jobs stay in its journal;
+- ``host_kill_restart``: a process of three agents (``agent_host``) is SIGKILLed, restarted;
+- ``source_restart``: the job source is SIGKILLed mid-stream and restarted from its journal:
+  no job emitted twice or skipped;
+- ``loss_dup``: 30 % of the incoming transfers, requests, acks and arrival batches are lost
+  and 30 % taken twice, all run long;
+- ``partition``: agents 0-2 on host 0 and 3-5 on host 1 (network namespaces joined by a
+  bridge); host 1's link is set down for ``--fault-ticks`` and up again. Each side must
+  balance within itself while cut, and the whole network come back to consensus after.
+
+Consensus: the RMS load deviation sqrt(mean_i (x_i - xbar)^2) <= ``eps`` (load units) for
+``HOLD`` ticks running; "back" is counted from the end of the fault (the restart, the heal).
+Output: DIR/faults.json, DIR/faults.md, DIR/faults.png and each case's bag and logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from lb_consensus.scenario import load_scenario, ScenarioError
+
+__all__ = ['CASES', 'main', 'run_case', 'recovery_ticks', 'rms_deviation']
+
+CASES = ('baseline', 'kill_restart', 'kill_no_restart', 'host_kill_restart', 'source_restart',
+         'loss_dup', 'partition')
+HOLD = 10            # ticks in eps-consensus that count as being back
+VICTIM = 3           # the agent killed
+HOST_A, HOST_B = [0, 1, 2], [3, 4, 5]
+REPO = Path(__file__).resolve().parent.parent
+NETNS = REPO / 'scripts' / 'netns_hosts.sh'
+
+
+class FaultError(RuntimeError):
+    """A case could not be run (one line)."""
+
+
+# -- measures (pure numpy) ----------------------------------------------------------------------
+
+def rms_deviation(q: np.ndarray, p: np.ndarray, agents: list[int] | None = None) -> np.ndarray:
+    """Per tick the RMS of x_i - xbar over ``agents`` (default all); q, p: (T, n)."""
+    cols = slice(None) if agents is None else np.asarray(agents)
+    q, p = q[:, cols], p[:, cols]
+    x = q / p
+    xbar = q.sum(axis=1) / p.sum(axis=1)
+    return np.sqrt(((x - xbar[:, None]) ** 2).mean(axis=1))
+
+
+def recovery_ticks(err: np.ndarray, after: int, eps: float, hold: int = HOLD) -> int | None:
+    """Ticks from ``after`` to the first tick t >= after with err[t:t+hold] all <= eps."""
+    ok = np.asarray(err) <= eps
+    for t in range(max(after, 0), len(ok) - hold + 1):
+        if ok[t:t + hold].all():
+            return t - after
+    return None
+
+
+# -- running ------------------------------------------------------------------------------------
+
+def _exe(name: str) -> str:
+    here = Path(sys.executable).parent / name
+    return str(here) if here.exists() else name
+
+
+class _Launch:
+    """An lb-launch child whose output is kept, and the moment it printed tick 0."""
+
+    def __init__(self, args: list[str], env: dict, log: Path, prefix: list[str] = ()) -> None:
+        self.log = log
+        self.lines: list[str] = []
+        self.tick0: float | None = None  # time.monotonic() of tick 0
+        self.proc = subprocess.Popen([*prefix, _exe('lb-launch'), *args], env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        with open(self.log, 'w') as out:
+            for line in self.proc.stdout:
+                out.write(line)
+                out.flush()
+                self.lines.append(line)
+                m = re.search(r'tick 0 at \+([0-9.]+) s', line) or \
+                    re.search(r'tick 0 at ([+-][0-9.]+) s', line)
+                if m and self.tick0 is None:
+                    self.tick0 = time.monotonic() + float(m.group(1))
+
+    def wait(self, timeout: float) -> int:
+        try:
+            code = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise FaultError(f'lb-launch did not finish within {timeout:.0f} s (log: '
+                             f'{self.log})') from None
+        self._reader.join(timeout=5)
+        return code
+
+    def text(self) -> str:
+        return ''.join(self.lines)
+
+
+def _netns(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([str(NETNS), *args], capture_output=True, text=True, timeout=60)
+    if check and proc.returncode != 0:
+        raise FaultError(f'netns_hosts.sh {" ".join(args)}: '
+                         f'{(proc.stderr or proc.stdout).strip().splitlines()[-1:]}')
+    return proc
+
+
+def netns_available() -> str | None:
+    """None if the partition case can run here, else why not."""
+    if os.geteuid() != 0:
+        return 'needs root (network namespaces)'
+    if shutil.which('ip') is None:
+        return "needs iproute2's ip"
+    if not NETNS.exists():
+        return f'{NETNS} is missing'
+    return None
+
+
+def run_case(case: str, out: Path, *, config: Path, duration: float, fault_at: int,
+             fault_ticks: int, eps: float, tick_period: float = 0.1,
+             env: dict | None = None) -> dict[str, Any]:
+    """Run one case; its figures (see the module docstring)."""
+    if case not in CASES:
+        raise FaultError(f'case {case!r} is not one of {", ".join(CASES)}')
+    env = dict(os.environ if env is None else env)
+    work = out / case
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    bag = work / 'bag'
+    common = [str(config), '--mode', 'jobs', '--duration', f'{duration:g}',
+              '--tick-period', f'{tick_period:g}']
+    at_s = f'{fault_at * tick_period:g}'
+    extra = {'baseline': [], 'loss_dup': ['--fault-drop', '0.3', '--fault-duplicate', '0.3'],
+             'kill_restart': ['--restart', '--kill', f'agent_{VICTIM}@{at_s}'],
+             'kill_no_restart': ['--journal', '--kill', f'agent_{VICTIM}@{at_s}'],
+             'host_kill_restart': ['--agents-per-process', '3', '--restart',
+                                   '--kill', f'agents_3-5@{at_s}'],
+             'source_restart': ['--restart', '--kill', f'job_source@{at_s}']}
+    t0 = time.monotonic()
+    timeout = duration + 120
+    if case == 'partition':
+        why = netns_available()
+        if why:
+            return {'case': case, 'skipped': why}
+        bag = _partition(work, common, env, fault_at=fault_at, fault_ticks=fault_ticks,
+                         tick_period=tick_period, timeout=timeout)
+    else:
+        launch = _Launch([*common, *extra[case], '--bag', str(work / 'bag')], env,
+                         work / 'launch.log')
+        code = launch.wait(timeout)
+        if code != 0:
+            raise FaultError(f'{case}: lb-launch exited with {code}; see {work / "launch.log"}')
+    wall = time.monotonic() - t0
+    result = _judge(case, bag, work, eps=eps, fault_at=fault_at, fault_ticks=fault_ticks)
+    result['wall_s'] = round(wall, 1)
+    return result
+
+
+def _partition(work: Path, common: list[str], env: dict, *, fault_at: int, fault_ticks: int,
+               tick_period: float, timeout: float) -> Path:
+    """Two hosts in network namespaces; host 1 is cut off for fault_ticks; one merged bag."""
+    prefix = f'lbf{os.getpid() % 10000}'
+    env = dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET')
+    _netns('down', '--prefix', prefix, check=False)
+    _netns('up', '2', '--prefix', prefix)
+    cuts: list[str] = []
+    try:
+        ns = [['ip', 'netns', 'exec', f'{prefix}{i}'] for i in (0, 1)]
+        a = _Launch([*common, '--agents', '0-2', '--hosts', '2', '--bag', str(work / 'bag_a')],
+                    env, work / 'launch_a.log', prefix=ns[0])
+        b = _Launch([*common, '--agents', '3-5', '--secondary', '--bag', str(work / 'bag_b')],
+                    env, work / 'launch_b.log', prefix=ns[1])
+        deadline = time.monotonic() + 90
+        while a.tick0 is None and time.monotonic() < deadline and a.proc.poll() is None:
+            time.sleep(0.05)
+        if a.tick0 is None:
+            a.proc.kill()
+            b.proc.kill()
+            raise FaultError(f'partition: the run did not start; see {work}/launch_a.log')
+        time.sleep(max(0.0, a.tick0 + fault_at * tick_period - time.monotonic()))
+        _netns('cut', '1', '--prefix', prefix)
+        cuts.append(f'cut at +{time.monotonic() - a.tick0:.2f} s')
+        time.sleep(fault_ticks * tick_period)
+        _netns('heal', '1', '--prefix', prefix)
+        cuts.append(f'healed at +{time.monotonic() - a.tick0:.2f} s')
+        codes = (a.wait(timeout), b.wait(timeout))
+        (work / 'cuts.txt').write_text('\n'.join(cuts) + '\n')
+        if any(codes):
+            raise FaultError(f'partition: lb-launch exited with {codes}; see {work}')
+    finally:
+        _netns('down', '--prefix', prefix, check=False)
+    merged = work / 'bag'
+    proc = subprocess.run([_exe('lb-bag'), 'merge', str(merged), str(work / 'bag_a'),
+                           str(work / 'bag_b')], capture_output=True, text=True, timeout=120)
+    if proc.returncode != 0:
+        raise FaultError(f'partition: lb-bag merge failed: {proc.stderr.strip()}')
+    return merged
+
+
+# -- judging ------------------------------------------------------------------------------------
+
+def _restored_tick(log: Path, start_ns: int, period: float) -> int | None:
+    """The tick at which a restarted node logged 'restored from' (its INFO time stamp)."""
+    if not log.exists():
+        return None
+    m = re.search(r'\[INFO\] \[(\d+\.\d+)\] \[[^\]]+\]: restored from', log.read_text())
+    if not m:
+        return None
+    return int((float(m.group(1)) * 1e9 - start_ns) / (period * 1e9)) + 1
+
+
+def _journal_jobs(path: Path) -> dict[str, int]:
+    """Jobs held in an agent's journal: its queue and its unacknowledged transfers."""
+    from lb_consensus.journal import Journal
+
+    last = Journal(path.parent, int(path.stem.split('_')[1])).load() if path.exists() else None
+    if last is None:
+        return {'tick': None, 'queued': 0, 'pending': 0}
+    snap = last[1]
+    return {'tick': last[0], 'queued': len(snap['queue']['jobs']),
+            'pending': sum(len(jobs) for _, _, jobs, *_ in snap['pending'])}
+
+
+def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
+           fault_ticks: int) -> dict[str, Any]:
+    from lb_consensus import analysis, sim
+
+    run = analysis.load_run(bag)
+    led = analysis.ledger(run)
+    st = led['status']
+    c = led['counts']
+    dup_arrivals = sum(1 for p in led['problems'] if 'arrived' in p and 'times' in p)
+    q = np.nan_to_num(run.filled('queue_length'))
+    p = np.broadcast_to(np.asarray(run.scenario.agents.productivity, float), q.shape)
+    T = run.ticks
+    agents = list(range(run.n))
+    logs = Path(f'{bag}.logs')
+    fault_end = fault_at
+    if case in ('kill_restart', 'host_kill_restart'):
+        # back: the first tick after the kill at which every victim published again
+        victims = [VICTIM] if case == 'kill_restart' else HOST_B
+        gone = ~run.present[:, victims].all(axis=1)
+        after = np.flatnonzero(~gone[fault_at:]) + fault_at
+        down = np.flatnonzero(gone[fault_at:])
+        fault_end = int(after[after > fault_at + down[0]][0]) if len(down) and \
+            (after > fault_at + down[0]).any() else fault_at
+    elif case == 'source_restart':
+        back = _restored_tick(logs / 'job_source.log', run.start_ns, run.tick_period)
+        fault_end = back if back is not None else fault_at
+    elif case == 'kill_no_restart':
+        agents = [i for i in agents if i != VICTIM]
+    elif case == 'partition':
+        fault_end = fault_at + fault_ticks
+    elif case in ('baseline', 'loss_dup'):
+        fault_end = 0
+    err = rms_deviation(q, p, agents)
+    res: dict[str, Any] = {
+        'case': case,
+        'jobs_injected': st['arrived'], 'initial': st['initial'], 'new': st['new'],
+        'completed': st['completed'], 'queued': st['queued'], 'in_flight': st['in_flight'],
+        'lost': c['lost'] + c['wrong_agent'],
+        'duplicated': c['double_completion'] + c['from_nowhere'] + dup_arrivals,
+        'ledger_balanced': led['balanced'], 'bag_complete': led['bag_complete'],
+        'problems': led['problems'][:3],
+        'ticks': T, 'fault_tick': fault_at if case not in ('baseline', 'loss_dup') else None,
+        'fault_end_tick': fault_end if case not in ('baseline', 'loss_dup') else None,
+        'eps': eps,
+        'err_before': _median(err, fault_at - 30, fault_at),
+        'err_peak': float(err[fault_at:].max()) if T > fault_at else None,
+        'err_final': float(err[-1]),
+        'ticks_back_to_eps': recovery_ticks(err, fault_end, eps),
+        'missing_agent_ticks': run.missing_ticks,
+    }
+    if case == 'kill_no_restart':
+        held = _journal_jobs(logs / 'journal' / f'agent_{VICTIM}.sqlite')
+        res['held_by_dead_journal'] = held['queued'] + held['pending']
+        res['dead_journal'] = held
+        res['consensus_among'] = agents
+    if case == 'partition':
+        lo, hi = fault_at + fault_ticks // 2, fault_at + fault_ticks
+        res['partition'] = {
+            side: {'agents': ids, 'err_within_while_cut': _median(
+                rms_deviation(q, p, ids), lo, hi),
+                'err_whole_while_cut': _median(err, lo, hi)}
+            for side, ids in (('host_0', HOST_A), ('host_1', HOST_B))}
+        cuts = work / 'cuts.txt'
+        res['partition']['timing'] = cuts.read_text().split('\n')[:2] if cuts.exists() else []
+    if case == 'source_restart' or run.scenario.arrivals.kind != 'none':
+        res['source'] = _source_check(run, sim)
+    res['passed'] = bool(res['lost'] == 0 and res['duplicated'] == 0 and led['balanced']
+                         and res['ticks_back_to_eps'] is not None
+                         and res.get('source', {}).get('skipped_jobs', 0) == 0)
+    return res
+
+
+def _median(v: np.ndarray, lo: int, hi: int) -> float | None:
+    seg = v[max(lo, 0):max(hi, 0)]
+    return float(np.median(seg)) if len(seg) else None
+
+
+def _source_check(run, sim) -> dict[str, Any]:
+    """Every scenario job due before the last acknowledged batch's tick was emitted once."""
+    jobs = sim.generate_jobs(run.scenario)
+    offset = sim.initial_jobs(run.scenario).count
+    A = run.arrivals
+    ids = A['job_id'] if len(A['batch_id']) else np.zeros(0, np.int64)
+    acked = np.isin(A['batch_id'], run.arrival_acks['batch_id']) if len(A['batch_id']) \
+        else np.zeros(0, bool)
+    last = int(A['tick'][acked].max()) if acked.any() else -1
+    due = offset + np.flatnonzero(jobs.ticks <= last)
+    uniq, counts = np.unique(ids, return_counts=True)
+    # a batch sent twice carries the same jobs under the same batch id: one emission
+    by_batch = {}
+    for b, j in zip(A['batch_id'][A['job_batch']].tolist(), ids.tolist()):
+        by_batch.setdefault(j, set()).add(b)
+    return {'jobs_due': int(len(due)), 'jobs_emitted': int(len(uniq)),
+            'skipped_jobs': int(len(np.setdiff1d(due, uniq))),
+            'jobs_under_two_batch_ids': int(sum(len(v) > 1 for v in by_batch.values())),
+            'batches_sent': int(len(A['batch_id'])),
+            'batches_unacked': led_unacked(run)}
+
+
+def led_unacked(run) -> int:
+    return int(len(np.setdiff1d(run.arrivals['batch_id'], run.arrival_acks['batch_id'])))
+
+
+# -- report -------------------------------------------------------------------------------------
+
+def _table(results: list[dict]) -> str:
+    head = ('| case | injected | completed | queued | in flight | journal | lost | duplicated '
+            '| fault ticks | back to ε (ticks) | passed |')
+    rows = [head, '|' + '---|' * 11]
+    for r in results:
+        if 'skipped' in r:
+            rows.append(f'| {r["case"]} | skipped: {r["skipped"]} |' + ' |' * 9)
+            continue
+        span = (f'{r["fault_tick"]}–{r["fault_end_tick"]}' if r['fault_tick'] is not None
+                else 'whole run' if r['case'] == 'loss_dup' else '—')
+        rows.append(f'| {r["case"]} | {r["jobs_injected"]} | {r["completed"]} | {r["queued"]} '
+                    f'| {r["in_flight"]} | {r.get("held_by_dead_journal", "—")} | {r["lost"]} '
+                    f'| {r["duplicated"]} | {span} | {r["ticks_back_to_eps"]} '
+                    f'| {"yes" if r["passed"] else "NO"} |')
+    return '\n'.join(rows)
+
+
+def _plot(results: list[dict], out: Path) -> None:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    from lb_consensus import analysis
+
+    done = [r for r in results if 'skipped' not in r]
+    if not done:
+        return
+    fig, axes = plt.subplots(len(done), 1, figsize=(9, 2.2 * len(done)), sharex=True,
+                             squeeze=False)
+    for ax, r in zip(axes[:, 0], done):
+        run = analysis.load_run(out / r['case'] / 'bag')
+        q = np.nan_to_num(run.filled('queue_length'))
+        p = np.broadcast_to(np.asarray(run.scenario.agents.productivity, float), q.shape)
+        err = rms_deviation(q, p, r.get('consensus_among'))
+        ax.semilogy(np.maximum(err, 1e-2), lw=0.8)
+        ax.axhline(r['eps'], color='k', ls=':', lw=0.8)
+        if r['fault_tick'] is not None:
+            ax.axvspan(r['fault_tick'], r['fault_end_tick'], color='r', alpha=0.15)
+        ax.set_ylabel('RMS dev')
+        ax.set_title(f'{r["case"]}: lost {r["lost"]}, duplicated {r["duplicated"]}, back to '
+                     f'ε in {r["ticks_back_to_eps"]} ticks', fontsize=9)
+    axes[-1, 0].set_xlabel('tick')
+    fig.tight_layout()
+    fig.savefig(out / 'faults.png', dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='lb-faults', description=__doc__.splitlines()[0])
+    parser.add_argument('cases', nargs='*', help=f'default: all of {", ".join(CASES)}')
+    parser.add_argument('--config', type=Path, default=REPO / 'config' / 'faults_six_node.yaml')
+    parser.add_argument('--out', type=Path, default=Path('runs/faults'))
+    parser.add_argument('--duration', type=float, default=30.0, help='seconds per case')
+    parser.add_argument('--fault-at', type=int, default=120, help='tick of the fault')
+    parser.add_argument('--fault-ticks', type=int, default=50,
+                        help='ticks the partition lasts')
+    parser.add_argument('--eps', type=float, default=8.0, help='RMS load deviation of '
+                        'epsilon-consensus (load units)')
+    parser.add_argument('--tick-period', type=float, default=0.1)
+    args = parser.parse_args(argv)
+    try:
+        cases = args.cases or list(CASES)
+        bad = [c for c in cases if c not in CASES]
+        if bad:
+            raise FaultError(f'case {bad[0]!r} is not one of {", ".join(CASES)}')
+        load_scenario(args.config)
+        if args.fault_at * args.tick_period >= args.duration:
+            raise FaultError(f'--fault-at {args.fault_at} is after the run '
+                             f'({args.duration:g} s of {args.tick_period:g} s ticks)')
+        args.out.mkdir(parents=True, exist_ok=True)
+        results = []
+        for case in cases:
+            print(f'lb-faults: {case} ...', file=sys.stderr, flush=True)
+            r = run_case(case, args.out, config=args.config.resolve(), duration=args.duration,
+                         fault_at=args.fault_at, fault_ticks=args.fault_ticks, eps=args.eps,
+                         tick_period=args.tick_period)
+            results.append(r)
+            print(f'lb-faults: {case}: ' + (f'skipped ({r["skipped"]})' if 'skipped' in r else
+                  f'injected {r["jobs_injected"]}, lost {r["lost"]}, duplicated '
+                  f'{r["duplicated"]}, back to eps in {r["ticks_back_to_eps"]} ticks, '
+                  f'{r["wall_s"]} s'), file=sys.stderr, flush=True)
+    except (FaultError, ScenarioError) as err:
+        print(f'lb-faults: {err}', file=sys.stderr)
+        return 2
+    (args.out / 'faults.json').write_text(json.dumps(results, indent=2))
+    (args.out / 'faults.md').write_text('# lb-faults\n\n' + _table(results) + '\n')
+    _plot(results, args.out)
+    print(json.dumps(results, indent=2))
+    print(f'lb-faults: table in {args.out / "faults.md"}, plot {args.out / "faults.png"}',
+          file=sys.stderr)
+    failed = [r['case'] for r in results if 'skipped' not in r and not r['passed']]
+    if failed:
+        print(f'lb-faults: FAILED {", ".join(failed)}', file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
