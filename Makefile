@@ -15,7 +15,8 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 	scripts/build_msgs.py
 PKG_SOURCES := setup.py setup.cfg package.xml
 
-.PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros bench-analyze paper
+.PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros bench-analyze paper \
+	faults soak
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
@@ -26,6 +27,8 @@ help:
 	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
 	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'
 	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
+	@echo 'make faults        crash, partition, loss and restart scenarios over DDS (JSON, runs/faults/)'
+	@echo 'make soak          30 min of arrivals on 16 agents: memory and ledger (JSON, runs/bench/)'
 	@echo 'make clean         remove $(VENV), build and run outputs'
 
 setup: $(STAMPS)/pkg
@@ -74,6 +77,15 @@ colcon-check: setup
 
 bench-sim: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_sim.py --out runs/bench/sim.json
+
+# The fault scenarios over real DDS (the partition needs root for network namespaces):
+# a JSON table on stdout, runs/faults/faults.{json,md,png}. About 6 minutes.
+faults: setup
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) OPENBLAS_NUM_THREADS=1 $(VENV)/bin/lb-faults --out runs/faults $(FAULTS_ARGS)
+
+# 30 minutes (SOAK_ARGS='--minutes M' to change) of steady arrivals on 16 agents.
+soak: setup
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) OPENBLAS_NUM_THREADS=1 $(PY) bench/soak.py --out runs/bench/soak.json $(SOAK_ARGS)
 
 bench-ros: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_ros.py --out runs/bench/ros.json

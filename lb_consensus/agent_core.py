@@ -170,6 +170,9 @@ class AgentConfig:
     retry_ticks: int = 3
     seed: int = 0
     redistribution: bool = True  # False: the paper's baseline, every agent serves its own jobs
+    # every agent's productivity, from the scenario (empty: unknown, not checked): a
+    # neighbour's LoadStamped must claim its own, and a pull is capped with the requester's
+    productivities: tuple[float, ...] = ()
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: str | None = None,
@@ -200,7 +203,9 @@ class AgentConfig:
             mode=mode or scenario.protocol.mode, step_kind=step.kind, alpha=step.alpha,
             step_a=step.a, step_b=step.b, noise=meas.noise, sigma_own=meas.sigma_own,
             sigma_neighbor=meas.sigma_neighbor, max_delay=meas.max_delay,
-            retry_ticks=retry_ticks, seed=scenario.seed, redistribution=redistribution)
+            retry_ticks=retry_ticks, seed=scenario.seed, redistribution=redistribution,
+            productivities=scenario.agents.productivity
+            if scenario.agents.productivity_start is None else ())
 
     def step_at(self, t: int) -> float:
         return self.alpha if self.step_kind == 'constant' else self.step_a / (t + self.step_b)
@@ -297,7 +302,8 @@ class AgentCore:
             'jobs_arrived', 'jobs_completed', 'jobs_sent', 'jobs_received', 'transfers_sent',
             'transfers_retried', 'transfers_refused', 'duplicates', 'requests_served',
             'measurements_used', 'measurements_refused', 'measurements_stale',
-            'topology_missing', 'work_clipped'), 0)
+            'topology_missing', 'work_clipped', 'requests_capped'), 0)
+        self._own_recent: deque[float] = deque(maxlen=cfg.max_delay + 2)
         self.work = dict.fromkeys(('arrived', 'completed', 'sent', 'received'), 0.0)
 
     # -- durability: everything a restarted agent needs, as plain data ----------------------
@@ -377,6 +383,10 @@ class AgentCore:
             reason = f'queue_length {queue!r} is not a finite number >= 0'
         elif not (math.isfinite(productivity) and productivity > 0):
             reason = f'productivity {productivity!r} is not a finite number > 0'
+        elif self.cfg.productivities and not math.isclose(
+                productivity, self.cfg.productivities[topic_agent], rel_tol=1e-9):
+            reason = (f'productivity {productivity!r} of agent {topic_agent} is not the '
+                      f"scenario's {self.cfg.productivities[topic_agent]!r}")
         if reason is not None:
             self.counters['measurements_refused'] += 1
             raise MeasurementRefused(reason)
@@ -466,6 +476,7 @@ class AgentCore:
     def publish_state(self, t: int) -> float:
         """Phase 1: the queue this agent reports for tick t (also its own measurement)."""
         self._own_snapshot = self.queue_length
+        self._own_recent.append(self._own_snapshot)
         return self._own_snapshot
 
     def _open_links(self, t: int) -> set[int]:
@@ -526,6 +537,10 @@ class AgentCore:
                     self.counters['work_clipped'] += 1
                 self.fluid_q = max(q, 0.0)
         for requester, _, work in self._requests:
+            cap = self._request_cap(requester, out.step_size)
+            if work > cap:
+                self.counters['requests_capped'] += 1
+                work = cap
             if cfg.mode == 'jobs' and self._push(requester, work, t, out):
                 self.counters['requests_served'] += 1
         self._requests.clear()
@@ -533,6 +548,17 @@ class AgentCore:
         out.transfers.extend(self._retries(t))
         self._serve(out)
         return out
+
+    def _request_cap(self, requester: int, step: float) -> float:
+        """The most a pull from ``requester`` can ask under the protocol: its flow
+        alpha p_i b_ij (y_j - y_i) is at most alpha p_i b_ij y_j, with y_j what it may have
+        measured of this agent (its largest recent queue, plus noise at 4 sigma)."""
+        if not self.cfg.productivities:
+            return math.inf
+        p_i = self.cfg.productivities[requester]
+        b = float(protocol.edge_weights(self.cfg.weights, self.p, p_i))
+        q = max(self._own_recent, default=self._own_snapshot)
+        return step * p_i * b * (q + 4 * self.cfg.sigma_neighbor) / self.p
 
     def _push(self, receiver: int, work: float, t: int, out: TickActions) -> bool:
         # only the jobs mode moves work between agents (the fluid mode changes q_i alone)

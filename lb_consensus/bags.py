@@ -33,7 +33,11 @@ What this module does:
   provisional ``metadata.yaml`` or, failing that, from the RunControl in the bag). Rewriting
   instead of patching in place means a crash during ``reindex`` leaves the original intact.
 
-``python -m lb_consensus.bags info|reindex PATH`` runs the same from a shell.
+``merge(out, inputs)`` joins the bags that several recorders (one per host) wrote of one run:
+the union of their messages, a sample that two recorders both received written once.
+
+``python -m lb_consensus.bags info|reindex PATH`` and ``... merge OUT IN [IN ...]`` (also
+``lb-bag``) run the same from a shell.
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ import argparse
 from binascii import crc32
 from dataclasses import dataclass, field
 from functools import lru_cache
-from io import StringIO
+from hashlib import blake2b
+from heapq import merge as merge_sorted
 import os
 from pathlib import Path
 import struct
@@ -57,11 +62,12 @@ from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 from rosbags.typesys.store import Typestore
 from ruamel.yaml import YAML
+import yaml as pyyaml
 
 __all__ = [
     'BagError', 'BagMessage', 'BagInfo', 'BagWriter', 'ReindexReport', 'TopicInfo',
     'INTERFACE_PACKAGE', 'RUN_CONTROL_TYPE', 'SCENARIO_KEYS',
-    'bag_info', 'is_complete', 'iter_messages', 'make_qos', 'msg_dir', 'read_bag',
+    'bag_info', 'is_complete', 'iter_messages', 'make_qos', 'merge', 'msg_dir', 'read_bag',
     'reindex', 'scenario_yaml', 'typestore',
 ]
 
@@ -170,11 +176,10 @@ def _metadata_info(mcap_name: str, topics: Sequence[_Topic], start: int, end: in
 
 
 def _yaml(obj: Any) -> str:
-    yaml = YAML(typ='safe')
-    yaml.default_flow_style = False
-    out = StringIO()
-    yaml.dump(obj, out)
-    return out.getvalue()
+    # libyaml's emitter: the recorder refreshes metadata.yaml every flush, and ruamel's pure
+    # Python emitter took 80 ms for 45 topics (12 times as long)
+    return pyyaml.dump(obj, Dumper=getattr(pyyaml, 'CSafeDumper', pyyaml.SafeDumper),
+                       default_flow_style=False, sort_keys=False, allow_unicode=True)
 
 
 def _metadata_text(info: dict) -> str:
@@ -786,15 +791,103 @@ def _write_mcap(target: Path, header: bytes, chunks: list[_Chunk], schemas: dict
         os.fsync(out.fileno())
 
 
+# -- merge ----------------------------------------------------------------------------------
+
+def merge(out: str | Path, inputs: Sequence[str | Path]) -> dict:
+    """Write a new bag ``out`` with the union of the messages of ``inputs``, in time order.
+
+    The inputs are bags of one run recorded at the same time by several recorders (one per
+    host): a message with the same topic and the same CDR bytes is the same publisher sample,
+    written once, at its earliest receive timestamp. Exactly: the multiset union, so a message
+    that one recorder has twice (two samples with equal content) is written twice. Messages are
+    copied as raw CDR, never decoded (compared by a 128-bit BLAKE2 digest of topic and bytes).
+    Topics keep their types, definitions and offered QoS (the profiles of all inputs);
+    ``custom_data`` is that of the inputs (the scenario must agree), else taken from the first
+    RunControl as the recorder does. Returns path, inputs, messages_in, written, duplicates
+    and topics (topic -> messages written).
+    """
+    out = Path(out)
+    if out.exists():
+        raise BagError(f'{out}: exists already; a bag is written to a new directory')
+    if not inputs:
+        raise BagError(f'{out}: no input bags to merge')
+    custom: dict[str, str] = {}
+    for path in inputs:
+        for key, value in bag_info(path).custom_data.items():
+            if key in SCENARIO_KEYS.values() and custom.get(key, value) != value:
+                raise BagError(f'{path}: {key} differs from that of the bags before it; '
+                               'merge bags of one run only')
+            custom.setdefault(key, value)
+    store = typestore()
+    readers: list[AnyReader] = []
+    try:
+        readers.extend(_open_reader(path, repair=False) for path in inputs)
+        topics: dict[str, tuple[str, list[Qos]]] = {}
+        for path, reader in zip(inputs, readers):
+            for conn in reader.connections:
+                msgtype, qos = topics.setdefault(conn.topic, (conn.msgtype, []))
+                if msgtype != conn.msgtype:
+                    raise BagError(f'{path}: topic {conn.topic} has type {conn.msgtype}, '
+                                   f'not {msgtype} as in the bags before it')
+                qos.extend(q for q in getattr(conn.ext, 'offered_qos_profiles', [])
+                           if q not in qos)
+                if msgtype not in store.fielddefs and conn.msgdef.data:
+                    store.register(get_types_from_msg(conn.msgdef.data, msgtype))
+
+        def stream(index: int, reader: AnyReader) -> Iterator[tuple[int, int, str, bytes]]:
+            for conn, timestamp, raw in reader.messages():
+                yield timestamp, index, conn.topic, raw
+
+        hashes = {topic: blake2b(topic.encode() + b'\0', digest_size=16) for topic in topics}
+
+        # digest -> [times written, times seen in input 0, input 1, ...]
+        counts: dict[int, list[int]] = {}
+        messages_in = 0
+        with BagWriter(out, store=store) as writer:
+            writer.custom_data.update(custom)
+            for topic, (msgtype, qos) in topics.items():
+                writer.add_topic(topic, msgtype, qos=qos)
+            for timestamp, index, topic, raw in merge_sorted(
+                    *(stream(i, r) for i, r in enumerate(readers)), key=lambda m: m[0]):
+                messages_in += 1
+                digest = hashes[topic].copy()
+                digest.update(raw)
+                seen = counts.setdefault(int.from_bytes(digest.digest(), 'little'),
+                                         [0] * (len(readers) + 1))
+                seen[index + 1] += 1
+                if seen[index + 1] > seen[0]:
+                    seen[0] += 1
+                    writer.write(topic, raw, timestamp)
+            written = writer.counts
+    finally:
+        for reader in readers:
+            reader.close()
+    total = sum(written.values())
+    return {'path': out, 'inputs': [Path(p) for p in inputs], 'messages_in': messages_in,
+            'written': total, 'duplicates': messages_in - total, 'topics': written}
+
+
 # -- command line ---------------------------------------------------------------------------
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m lb_consensus.bags info|reindex PATH``: show a bag, or repair a killed one."""
+    """``python -m lb_consensus.bags info|reindex PATH``: show a bag, or repair a killed one;
+    ``merge OUT IN [IN ...]``: join the bags of one run recorded on several hosts."""
     parser = argparse.ArgumentParser(prog='python -m lb_consensus.bags', description=main.__doc__)
-    parser.add_argument('command', choices=['info', 'reindex'])
-    parser.add_argument('path', type=Path)
+    parser.add_argument('command', choices=['info', 'reindex', 'merge'])
+    parser.add_argument('paths', type=Path, nargs='+', metavar='PATH',
+                        help='the bag; for merge: OUT IN [IN ...]')
     args = parser.parse_args(argv)
+    if args.command == 'merge' and len(args.paths) < 2:
+        parser.error('merge: give OUT and at least one IN bag')
+    if args.command != 'merge' and len(args.paths) != 1:
+        parser.error(f'{args.command}: give one PATH')
+    args.path = args.paths[0]
     try:
+        if args.command == 'merge':
+            result = merge(args.path, args.paths[1:])
+            print(f'{result["path"]}: {result["messages_in"]} messages in, '
+                  f'{result["written"]} written, {result["duplicates"]} duplicates dropped')
+            return 0
         if args.command == 'reindex':
             report = reindex(args.path)
             if not report.rewritten:

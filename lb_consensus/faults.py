@@ -186,11 +186,10 @@ def run_case(case: str, out: Path, *, config: Path, duration: float, fault_at: i
 def _partition(work: Path, common: list[str], env: dict, *, fault_at: int, fault_ticks: int,
                tick_period: float, timeout: float) -> Path:
     """Two hosts in network namespaces; host 1 is cut off for fault_ticks; one merged bag."""
-    prefix = f'lbf{os.getpid() % 10000}'
+    prefix = f'lbf{os.getpid() % 10000}h'
     env = dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET')
     _netns('down', '--prefix', prefix, check=False)
     _netns('up', '2', '--prefix', prefix)
-    cuts: list[str] = []
     try:
         ns = [['ip', 'netns', 'exec', f'{prefix}{i}'] for i in (0, 1)]
         a = _Launch([*common, '--agents', '0-2', '--hosts', '2', '--bag', str(work / 'bag_a')],
@@ -206,12 +205,15 @@ def _partition(work: Path, common: list[str], env: dict, *, fault_at: int, fault
             raise FaultError(f'partition: the run did not start; see {work}/launch_a.log')
         time.sleep(max(0.0, a.tick0 + fault_at * tick_period - time.monotonic()))
         _netns('cut', '1', '--prefix', prefix)
-        cuts.append(f'cut at +{time.monotonic() - a.tick0:.2f} s')
-        time.sleep(fault_ticks * tick_period)
+        cut = time.monotonic() - a.tick0
+        time.sleep(max(0.0, a.tick0 + (fault_at + fault_ticks) * tick_period
+                       - time.monotonic()))
         _netns('heal', '1', '--prefix', prefix)
-        cuts.append(f'healed at +{time.monotonic() - a.tick0:.2f} s')
+        heal = time.monotonic() - a.tick0
+        (work / 'cuts.json').write_text(json.dumps({
+            'cut_s': round(cut, 3), 'heal_s': round(heal, 3),
+            'cut_tick': int(cut / tick_period), 'heal_tick': int(heal / tick_period) + 1}))
         codes = (a.wait(timeout), b.wait(timeout))
-        (work / 'cuts.txt').write_text('\n'.join(cuts) + '\n')
         if any(codes):
             raise FaultError(f'partition: lb-launch exited with {codes}; see {work}')
     finally:
@@ -277,7 +279,8 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
     elif case == 'kill_no_restart':
         agents = [i for i in agents if i != VICTIM]
     elif case == 'partition':
-        fault_end = fault_at + fault_ticks
+        cuts = json.loads((work / 'cuts.json').read_text())
+        fault_at, fault_end = cuts['cut_tick'], cuts['heal_tick']
     elif case in ('baseline', 'loss_dup'):
         fault_end = 0
     err = rms_deviation(q, p, agents)
@@ -304,14 +307,13 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
         res['dead_journal'] = held
         res['consensus_among'] = agents
     if case == 'partition':
-        lo, hi = fault_at + fault_ticks // 2, fault_at + fault_ticks
+        lo, hi = (fault_at + fault_end) // 2, fault_end  # the second half of the cut
         res['partition'] = {
             side: {'agents': ids, 'err_within_while_cut': _median(
                 rms_deviation(q, p, ids), lo, hi),
                 'err_whole_while_cut': _median(err, lo, hi)}
             for side, ids in (('host_0', HOST_A), ('host_1', HOST_B))}
-        cuts = work / 'cuts.txt'
-        res['partition']['timing'] = cuts.read_text().split('\n')[:2] if cuts.exists() else []
+        res['partition']['timing'] = cuts
     if case == 'source_restart' or run.scenario.arrivals.kind != 'none':
         res['source'] = _source_check(run, sim)
     res['passed'] = bool(res['lost'] == 0 and res['duplicated'] == 0 and led['balanced']

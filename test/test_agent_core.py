@@ -185,6 +185,8 @@ def test_duplicate_transfer_applied_once_and_refusals_return_jobs():
     ((1, 1, 0, float('nan'), 1.0, 0), 'queue_length nan'),
     ((1, 1, 0, -1.0, 1.0, 0), 'queue_length -1.0'),
     ((1, 1, 0, 1.0, float('inf'), 0), 'productivity inf'),
+    # a neighbour claiming a larger productivity would draw more work (b = p_j / p_i)
+    ((1, 1, 0, 10.0, 1e6, 0), "productivity 1000000.0 of agent 1 is not the scenario's 0.75"),
 ])
 def test_bad_measurements_change_nothing(args, reason):
     s = load_scenario(REPO / 'config' / 'six_node.yaml')
@@ -195,6 +197,22 @@ def test_bad_measurements_change_nothing(args, reason):
     a.on_topology(0, [1, 2], [0, 0])
     act = a.compute(0)
     assert act.control == 0.0 and a.counters['measurements_refused'] == 1
+
+
+def test_a_pull_is_capped_at_what_the_protocol_can_ask():
+    # agent 5 hears agent 0 (link 0 -> 5): its flow alpha p_5 b (y_0 - y_5) is at most
+    # alpha q_0 with the paper's weights, whatever the TransferRequest says
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    init = sim.initial_jobs(s)
+    a0 = AgentCore(AgentConfig.from_scenario(s, 0, mode='jobs'), initial_jobs=records(init, 0))
+    q0 = a0.publish_state(0)
+    a0.on_topology(0, [], [])
+    assert a0.on_request(5, 0, 1e9)
+    act = a0.compute(0)
+    moved = sum(j.complexity for tr in act.transfers for j in tr.jobs)
+    biggest = max(j.complexity for j in a0.queue.records())
+    assert a0.counters['requests_capped'] == 1
+    assert 0 < moved <= 0.1 * (q0 + 4 * s.measurement.sigma_neighbor) + biggest
 
 
 def test_closed_link_carries_nothing():

@@ -1,0 +1,70 @@
+"""The fault scenarios of ``lb-faults`` over real DDS, shortened: no job lost or doubled.
+
+Each case runs real processes (lb-launch; the partition: two launchers in two network
+namespaces), then the job ledger of its bag. ``make faults`` runs the same cases longer and
+prints the table. (Agent 3 killed and restarted, and 30 % loss and duplication, are also in
+test_analyze_launch.py.)
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from conftest import REPO
+from lb_consensus import faults
+
+pytestmark = pytest.mark.ros
+
+CONFIG = REPO / 'config' / 'faults_six_node.yaml'
+SHORT = dict(duration=16.0, fault_at=60, fault_ticks=40, eps=8.0)
+
+
+def _run(case: str, tmp_path, ros_env) -> dict:
+    r = faults.run_case(case, tmp_path, config=CONFIG, env=ros_env, **SHORT)
+    assert 'skipped' not in r, r
+    assert r['lost'] == 0 and r['duplicated'] == 0, r['problems']
+    assert r['bag_complete'] and r['ledger_balanced'], r['problems']
+    assert r['jobs_injected'] == r['completed'] + r['queued'] + r['in_flight']
+    return r
+
+
+def test_job_source_killed_mid_stream_resumes_without_emitting_a_job_twice(tmp_path, ros_env):
+    r = _run('source_restart', tmp_path, ros_env)
+    src = r['source']
+    assert src['skipped_jobs'] == 0 and src['jobs_under_two_batch_ids'] == 0, src
+    assert src['jobs_emitted'] >= src['jobs_due'] > 0
+    assert r['fault_end_tick'] > r['fault_tick']  # it was down, then restored from its journal
+    log = (tmp_path / 'source_restart' / 'bag.logs' / 'job_source.log').read_text()
+    assert 'restored from' in log
+
+
+def test_agent_killed_without_restart_keeps_its_jobs_in_its_journal(tmp_path, ros_env):
+    r = _run('kill_no_restart', tmp_path, ros_env)
+    # the bag's ledger holds agent 3's jobs as queued there; its journal has them
+    assert r['held_by_dead_journal'] > 0
+    assert r['dead_journal']['tick'] >= r['fault_tick'] - 2
+    # the others kept balancing among themselves
+    assert r['ticks_back_to_eps'] is not None, r
+
+
+def test_a_process_of_three_agents_killed_and_restarted(tmp_path, ros_env):
+    r = _run('host_kill_restart', tmp_path, ros_env)
+    assert r['missing_agent_ticks'] >= 3  # the gap of the three agents shows in the bag
+    assert r['fault_end_tick'] > r['fault_tick']
+    assert r['ticks_back_to_eps'] is not None, r
+
+
+@pytest.mark.skipif(faults.netns_available() is not None,
+                    reason=f'partition needs network namespaces: {faults.netns_available()}')
+def test_partition_each_side_balances_and_the_whole_heals(tmp_path, ros_env):
+    r = _run('partition', tmp_path, ros_env)
+    part = r['partition']
+    for side in ('host_0', 'host_1'):
+        assert part[side]['err_within_while_cut'] <= r['eps'], part
+    assert r['ticks_back_to_eps'] is not None, r
+    assert (tmp_path / 'partition' / 'bag_a').is_dir()
+    assert (tmp_path / 'partition' / 'bag_b').is_dir()
+    assert not [ns for ns in os.listdir('/run/netns') if ns.startswith('lbf')] \
+        if os.path.isdir('/run/netns') else True  # the namespaces are gone
