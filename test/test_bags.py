@@ -415,3 +415,102 @@ def test_command_line(tmp_path):
     bad = subprocess.run(run + ['info', str(tmp_path / 'nope')], capture_output=True,
                          text=True, timeout=60, env=env)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+# -- merge ----------------------------------------------------------------------------------
+
+def write_bag(path: Path, items: list, *, depth: int = 7) -> None:
+    """A bag of ``items`` [(type name, timestamp, message)], one topic per type."""
+    store = bags.typestore()
+    with BagWriter(path, store=store) as writer:
+        for name in dict.fromkeys(name for name, _, _ in items):
+            writer.add_topic(topic_of(name), PKG + name, qos=[bags.make_qos(depth=depth)])
+        for name, ts, msg in sorted(items, key=lambda item: item[1]):
+            writer.write(topic_of(name), store.serialize_cdr(msg, PKG + name), ts)
+
+
+def two_recorders(tmp_path: Path) -> tuple[Path, Path, list]:
+    """Bags A and B of one run: some samples in both (B received them 3 ms later), some in
+    one only, and in A one sample content twice; returns the union [(name, ts, msg)]."""
+    store = bags.typestore()
+    t0 = 1_700_000_000_000_000_000
+    control = filled(store, PKG + 'RunControl', 0)
+    control.scenario_yaml = SCENARIO
+    loads = [(t0 + 10_000_000 * k, filled(store, PKG + 'LoadStamped', k)) for k in range(8)]
+    delays = [(t0 + 10_000_000 * k + 1, filled(store, PKG + 'LinkDelay', k)) for k in range(3)]
+    a = [('RunControl', t0, control), *(('LoadStamped', ts, m) for ts, m in loads[:6]),
+         ('LoadStamped', t0 + 95_000_000, loads[0][1])]          # the same content again
+    b = [('RunControl', t0 + 2_000_000, control),
+         *(('LoadStamped', ts + 3_000_000, m) for ts, m in loads[3:]),
+         *(('LinkDelay', ts, m) for ts, m in delays)]
+    write_bag(tmp_path / 'a', a)
+    write_bag(tmp_path / 'b', b, depth=3)
+    union = [*a, *(('LoadStamped', ts + 3_000_000, m) for ts, m in loads[6:]),
+             *(('LinkDelay', ts, m) for ts, m in delays)]
+    return tmp_path / 'a', tmp_path / 'b', sorted(union, key=lambda item: item[1])
+
+
+def test_merge_writes_the_union_of_two_recorders(tmp_path):
+    a, b, union = two_recorders(tmp_path)
+    out = tmp_path / 'ab'
+    result = bags.merge(out, [a, b])
+    assert result['messages_in'] == 8 + 9 and result['written'] == len(union) == 13
+    assert result['duplicates'] == 4  # RunControl and loads 3, 4, 5
+    assert bags.is_complete(out)
+    got = [(m.topic, m.timestamp, plain(m.msg)) for m in bags.iter_messages(out)]
+    want = [(topic_of(name), ts, plain(msg)) for name, ts, msg in union]
+    assert got == want  # earliest receive time of each sample, in time order
+    info = bags.bag_info(out)
+    assert {t: i.count for t, i in info.topics.items()} == {
+        topic_of('RunControl'): 1, topic_of('LoadStamped'): 9, topic_of('LinkDelay'): 3}
+    assert info.custom_data[bags.SCENARIO_KEYS['yaml']] == SCENARIO
+    meta = YAML(typ='safe').load((out / 'metadata.yaml').read_text())
+    qos = {t['topic_metadata']['name']: [q['depth'] for q in
+                                         t['topic_metadata']['offered_qos_profiles']]
+           for t in meta['rosbag2_bagfile_information']['topics_with_message_count']}
+    assert qos[topic_of('LoadStamped')] == [7, 3] and qos[topic_of('LinkDelay')] == [3]
+    # merging a bag with itself changes nothing; with the merged bag neither
+    assert bags.merge(tmp_path / 'aa', [a, a])['written'] == 8
+    assert bags.merge(tmp_path / 'ab2', [out, b, a])['written'] == 13
+
+
+def test_merge_refuses_bags_of_other_runs(tmp_path):
+    store = bags.typestore()
+    a, _, _ = two_recorders(tmp_path)
+    other = filled(store, PKG + 'RunControl', 1)
+    other.scenario_yaml = 'name: other\n'
+    write_bag(tmp_path / 'c', [('RunControl', 5, other)])
+    with pytest.raises(BagError) as err:
+        bags.merge(tmp_path / 'ac', [a, tmp_path / 'c'])
+    _one_line(err, tmp_path / 'c', 'merge bags of one run only')
+    assert not (tmp_path / 'ac').exists()
+    shutil.copytree(a, tmp_path / 'killed')
+    kill_state(tmp_path / 'killed')
+    with pytest.raises(BagError) as err:
+        bags.merge(tmp_path / 'ak', [a, tmp_path / 'killed'])
+    _one_line(err, tmp_path / 'killed', 'reindex')
+
+
+def test_merge_command_line(tmp_path):
+    a, b, _ = two_recorders(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(Path(bags.__file__).resolve().parents[1]))
+
+    def run(*args):
+        return subprocess.run([sys.executable, '-m', 'lb_consensus.bags', 'merge',
+                               *map(str, args)], capture_output=True, text=True, timeout=60,
+                              env=env)
+
+    ok = run(tmp_path / 'ab', a, b)
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout.strip().splitlines() == [
+        f'{tmp_path / "ab"}: 17 messages in, 13 written, 4 duplicates dropped']
+    (tmp_path / 'notes.txt').write_text('hello')
+    for args, text in (((tmp_path / 'ab', a, b), 'exists already'),
+                       ((tmp_path / 'x', a, tmp_path / 'notes.txt'), 'not a bag directory'),
+                       ((tmp_path / 'x', a, tmp_path / 'nope'), 'no such bag directory'),
+                       ((tmp_path / 'x',), 'give OUT and at least one IN')):
+        bad = run(*args)
+        lines = bad.stderr.strip().splitlines()
+        assert bad.returncode == 2 and text in lines[-1], bad.stderr
+        assert len(lines) == 1 or lines[0].startswith('usage:'), bad.stderr
+    assert not (tmp_path / 'x').exists()
