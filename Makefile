@@ -16,7 +16,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml
 
 .PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros bench-analyze paper \
-	faults soak
+	faults soak security-check
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
@@ -28,6 +28,7 @@ help:
 	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'
 	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
 	@echo 'make faults        crash, partition, loss and restart scenarios over DDS (JSON, runs/faults/)'
+	@echo 'make security-check  the keystore against a Fast DDS with DDS Security (Debian 2.9, unpacked)'
 	@echo 'make soak          30 min of arrivals on 16 agents: memory and ledger (JSON, runs/bench/)'
 	@echo 'make clean         remove $(VENV), build and run outputs'
 
@@ -82,6 +83,11 @@ bench-sim: setup
 # a JSON table on stdout, runs/faults/faults.{json,md,png}. About 6 minutes.
 faults: setup
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) OPENBLAS_NUM_THREADS=1 $(VENV)/bin/lb-faults --out runs/faults $(FAULTS_ARGS)
+
+# The SROS2 keystore (scripts/make_keystore.py) against a security-enabled Fast DDS: Debian's
+# 2.9 packages unpacked into .venv/secure-fastdds (this venv's Fast DDS has no security).
+security-check: setup
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) scripts/secure_fastdds.sh $(abspath $(VENV))/secure-fastdds $(PY)
 
 # 30 minutes (SOAK_ARGS='--minutes M' to change) of steady arrivals on 16 agents.
 soak: setup

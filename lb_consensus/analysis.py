@@ -449,11 +449,37 @@ def _arrived_jobs(run: Run) -> dict[str, np.ndarray]:
     agent = [init.agents.astype(np.int64)] if init is not None else []
     comp = [init.complexities] if init is not None else []
     tick = [np.zeros(init.count, dtype=np.int64)] if init is not None else []
-    # batches applied: those with an ArrivalAck from their target
+    # batches applied: those with an ArrivalAck from their target, or (the recorder missed
+    # the ack) one of whose jobs was later sent on or completed: only the target can have
+    # applied it
     A, acks = run.arrivals, run.arrival_acks
     applied = np.isin(A['batch_id'], acks['batch_id']) if len(A['batch_id']) else \
         np.zeros(0, dtype=bool)
     rows = A['job_batch']
+    inferred = np.zeros(0, dtype=np.int64)
+    if len(rows) and not applied.all():
+        later = np.isin(A['job_id'], np.concatenate([run.transfer_jobs['id'],
+                                                     run.completions['id']]))
+        seen = np.zeros(len(applied), dtype=bool)
+        seen[rows[later]] = True
+        # the rest: an agent's own count of the jobs it took in (jobs_arrived in its last
+        # LoadStamped) beyond what the bag shows is the oldest of its unacknowledged batches
+        size = np.bincount(rows, minlength=len(applied))
+        last = _last_rows(run)
+        for i in range(run.n):
+            if last[i] < 0:
+                continue
+            reported = run.loads['jobs_arrived'][last[i], i]
+            mine = A['target'] == i
+            extra = int(reported) - int(size[mine & (applied | seen)].sum()) \
+                if not math.isnan(reported) else 0
+            todo = np.flatnonzero(mine & ~(applied | seen) & (A['tick'] <= last[i]))
+            todo = todo[np.argsort(A['tick'][todo], kind='stable')]
+            cum = np.cumsum(size[todo])
+            if extra > 0 and extra in cum:
+                seen[todo[:int(np.searchsorted(cum, extra)) + 1]] = True
+        inferred = np.flatnonzero(seen & ~applied)  # rows of A
+        applied = applied | seen
     if len(rows):
         use = applied[rows]
         ids.append(A['job_id'][use])
@@ -468,6 +494,7 @@ def _arrived_jobs(run: Run) -> dict[str, np.ndarray]:
         initial[:init.count] = True
     return {'id': cat(ids, np.int64), 'agent': cat(agent, np.int64),
             'complexity': cat(comp, np.float64), 'tick': cat(tick, np.int64),
+            'acks_inferred': inferred,  # rows of run.arrivals applied without an ack
             'initial': initial}
 
 
@@ -736,7 +763,17 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
     why = ' (the bag is incomplete: probably moved by a transfer missing from it)' \
         if incomplete else ''
     queued_end = (completed == 0) & (in_flight < 0)
-    for a in per_agent:
+    # an agent that stopped publishing before the end (killed) may have reported, in its
+    # last LoadStamped, jobs it applied but never committed nor acknowledged (their senders
+    # still hold them): its last report is not checked against the bag
+    stopped = {a['agent'] for a in per_agent if a['tick'] is not None
+               and a['tick'] < run.ticks - 1}
+    unverified = [f'agent {a["agent"]}: stopped at tick {a["tick"]} (of {run.ticks}); its '
+                  f'last report ({a["reported_queued"]} jobs queued) is not checked, the bag '
+                  f'gives {a["reconstructed_queued"]}' for a in per_agent
+                  if a['agent'] in stopped and not a['ok']]
+    checked = [a for a in per_agent if a['agent'] not in stopped]
+    for a in checked:
         short = a['reconstructed_queued'] - a['reported_queued']
         if a['reported_queued'] is None or short <= 0:
             continue
@@ -750,14 +787,14 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
                  f'nor in flight nor in its queue (agent {a["agent"]} reports '
                  f'{a["reported_queued"]} jobs queued, the bag gives '
                  f'{a["reconstructed_queued"]}){why}')
-    for a in per_agent:
+    for a in checked:
         extra = a['reported_queued'] - a['reconstructed_queued'] \
             if a['reported_queued'] is not None else 0
         if extra > 0:
             note('from_nowhere', f'agent {a["agent"]}: reports {a["reported_queued"]} jobs '
                  f'queued at tick {a["tick"]}, the bag accounts for '
                  f'{a["reconstructed_queued"]} ({extra} from nowhere)')
-    pend_bad = [a for a in per_agent if not a['pending_ok']]
+    pend_bad = [a for a in checked if not a['pending_ok']]
     for a in pend_bad:
         problems.append(f'agent {a["agent"]}: reports {a["reported_pending"]} transfers pending '
                         f'at tick {a["tick"]}, the bag gives {a["pending_low"]}..'
@@ -774,7 +811,15 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
     balanced = not any(counts.values()) and not problems
     return {
         'kind': 'jobs', 'mode': 'jobs', 'balanced': bool(balanced), 'status': status,
-        'bag_complete': not (gaps['missing_transfers'] or gaps['missing_batches']),
+        'bag_complete': not (gaps['missing_transfers'] or gaps['missing_batches']
+                             or len(jobs['acks_inferred'])),
+        'arrival_acks_inferred': int(len(jobs['acks_inferred'])),
+        'unverified': unverified,
+        # per agent at the end of the bag: jobs it holds queued, and in its pending transfers
+        'held_at_end': [{'agent': i, 'queued': int((queued_end & (holder == i)).sum()),
+                         'in_flight_from': int(((completed == 0) & (in_flight >= 0)
+                                                & (holder == i)).sum())}
+                        for i in range(run.n)],
         'missing': gaps,
         'counts': counts, 'listed': listed, 'problems': problems, 'per_agent': per_agent,
         'transfers': {'sent': int(len(TR['sender'])),
@@ -865,6 +910,10 @@ def _cross_check(run: Run, jobs: dict[str, np.ndarray], index: dict[int, int],
         for b in np.unique(arr_acks['batch_id'][sel]).tolist():
             r = batch_row.get(b)
             if r is not None:
+                q += int(batch_size[r])
+        # batches applied whose ack the bag misses: by their tick
+        for r in jobs['acks_inferred'].tolist():
+            if int(A['target'][r]) == i and int(A['tick'][r]) <= t:
                 q += int(batch_size[r])
         # transfers received (first accepted ack by i, stamped before)
         recv = (first['receiver'] == i) & (first['accepted'] == 1) & \

@@ -244,10 +244,12 @@ def _journal_jobs(path: Path) -> dict[str, int]:
 
     last = Journal(path.parent, int(path.stem.split('_')[1])).load() if path.exists() else None
     if last is None:
-        return {'tick': None, 'queued': 0, 'pending': 0}
+        return {'tick': None, 'queued': 0, 'pending': 0, 'outbox_completed': []}
     snap = last[1]
     return {'tick': last[0], 'queued': len(snap['queue']['jobs']),
-            'pending': sum(len(jobs) for _, _, jobs, *_ in snap['pending'])}
+            'pending': sum(len(jobs) for _, _, jobs, *_ in snap['pending']),
+            'outbox_completed': [int(j) for j in (snap.get('outbox') or {}).get('completed',
+                                                                                [])]}
 
 
 def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
@@ -302,9 +304,18 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
         'missing_agent_ticks': run.missing_ticks,
     }
     if case == 'kill_no_restart':
+        # the dead agent's jobs: those the bag leaves queued there must be in its journal
+        # (plus the completions of its last tick, if it died before reporting them); its
+        # pending transfers the bag shows accepted are the receivers' (a restart resolves
+        # them), the others are in flight
         held = _journal_jobs(logs / 'journal' / f'agent_{VICTIM}.sqlite')
-        res['held_by_dead_journal'] = held['queued'] + held['pending']
-        res['dead_journal'] = held
+        unreported = len(set(held.pop('outbox_completed')) - set(run.completions['id'].tolist()))
+        bag = led['held_at_end'][VICTIM]
+        res['held_by_dead_journal'] = held['queued']
+        res['dead_journal'] = {**held, 'completed_unreported': unreported,
+                               'bag_queued_there': bag['queued'],
+                               'bag_in_flight_from_it': bag['in_flight_from']}
+        res['journal_matches_bag'] = held['queued'] + unreported == bag['queued']
         res['consensus_among'] = agents
     if case == 'partition':
         lo, hi = (fault_at + fault_end) // 2, fault_end  # the second half of the cut
@@ -316,7 +327,9 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
         res['partition']['timing'] = cuts
     if case == 'source_restart' or run.scenario.arrivals.kind != 'none':
         res['source'] = _source_check(run, sim)
+    res['unverified'] = led['unverified']
     res['passed'] = bool(res['lost'] == 0 and res['duplicated'] == 0 and led['balanced']
+                         and res.get('journal_matches_bag', True)
                          and res['ticks_back_to_eps'] is not None
                          and res.get('source', {}).get('skipped_jobs', 0) == 0)
     return res

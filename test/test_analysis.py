@@ -102,13 +102,15 @@ class Synth:
 
 
 def write_jobs_run(path: Path, *, ticks: int = 40, drop_completion: int | None = None,
-                   double_completion: int | None = None, ack_lag: int = 0) -> dict:
+                   double_completion: int | None = None, ack_lag: int = 0,
+                   drop_arrival_ack: int | None = None) -> dict:
     """A consistent jobs-mode run: three AgentCore driven in process, everything recorded.
 
     ``drop_completion``: leave that job's completion out of the bag (a lost job);
     ``double_completion``: report that job's completion a second time, by another agent;
     ``ack_lag``: receivers' acknowledgements carry a tick that lags by this much (a late
-    receiver's clock).
+    receiver's clock); ``drop_arrival_ack``: leave that batch's ArrivalAck out (the
+    recorder missed it).
     """
     scen = parse_scenario(yaml.safe_load(SCENARIO), source=SCENARIO)
     b = Synth(path)
@@ -134,8 +136,9 @@ def write_jobs_run(path: Path, *, ticks: int = 40, drop_completion: int | None =
             b.write(f'/lb/agent_{a}/arrivals', 'JobArrivals', base, batch_id=batch, tick=t,
                     target_agent=a, jobs=[b.job(job)])
             cores[a].on_arrivals(batch, [job])
-            b.write('/lb/arrival_ack', 'ArrivalAck', base + 1000, batch_id=batch, agent_id=a,
-                    tick=t, job_count=1)
+            if batch != drop_arrival_ack:
+                b.write('/lb/arrival_ack', 'ArrivalAck', base + 1000, batch_id=batch,
+                        agent_id=a, tick=t, job_count=1)
             batch += 1
         for i, c in enumerate(cores):
             q = c.publish_state(t)
@@ -230,6 +233,18 @@ def test_a_late_receivers_ticks_do_not_unbalance_the_ledger(tmp_path):
     assert led['transfers']['sent'] > 0
     assert led['balanced'], led['problems'] + [x for v in led['listed'].values() for x in v]
     assert led['status']['completed'] == len(info['completed'])
+
+
+def test_a_missed_arrival_ack_is_inferred_from_what_happened_to_its_jobs(tmp_path, jobs_bag):
+    _, info = jobs_bag
+    # the first new job to be completed: its batch's ack is left out of the bag
+    first_new = min(j for j, _, _ in info['completed'] if j >= info['initial'])
+    batch = first_new - info['initial']  # one batch per job, in order
+    write_jobs_run(tmp_path / 'b', drop_arrival_ack=batch)
+    led = analysis.ledger(analysis.load_run(tmp_path / 'b'))
+    assert led['arrival_acks_inferred'] == 1 and not led['bag_complete']
+    assert led['balanced'], led['problems'] + [x for v in led['listed'].values() for x in v]
+    assert led['status']['arrived'] == info['initial'] + info['new']
 
 
 def test_lost_job_is_reported_by_id(tmp_path, jobs_bag):

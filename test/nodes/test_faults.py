@@ -43,7 +43,7 @@ def test_job_source_killed_mid_stream_resumes_without_emitting_a_job_twice(tmp_p
 def test_agent_killed_without_restart_keeps_its_jobs_in_its_journal(tmp_path, ros_env):
     r = _run('kill_no_restart', tmp_path, ros_env)
     # the bag's ledger holds agent 3's jobs as queued there; its journal has them
-    assert r['held_by_dead_journal'] > 0
+    assert r['held_by_dead_journal'] > 0 and r['journal_matches_bag'], r['dead_journal']
     assert r['dead_journal']['tick'] >= r['fault_tick'] - 2
     # the others kept balancing among themselves
     assert r['ticks_back_to_eps'] is not None, r

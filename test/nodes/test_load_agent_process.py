@@ -70,3 +70,31 @@ def test_bad_parameter_is_one_clear_line(ros_env, param, value, expect):
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and expect in lines[0], proc.stderr
     assert 'Traceback' not in proc.stderr
+
+
+@pytest.mark.parametrize('exe, args, expect', [
+    ('job_source', [], 'job_source: parameter scenario: missing'),
+    ('job_source', ['-p', 'scenario:={six}', '-p', 'journal_dir:={file}'],
+     'job_source: parameter journal_dir: '),
+    ('job_source', ['-p', 'scenario:={bad}'], 'protocol.weights'),
+    ('topology_manager', ['-p', 'scenario:={bad}'], 'protocol.weights'),
+    ('load_agent', ['-p', 'scenario:={six}', '-p', 'agent_id:=9'], 'agent_id: 9'),
+    ('load_agent', ['-p', 'scenario:={six}', '-p', 'journal_dir:={file}'],
+     'load_agent: parameter journal_dir: '),
+    ('load_agent', ['-p', 'scenario:={six}', '-p', 'fault_drop:=1.0'],
+     'parameter fault_drop: 1.0 is not in [0, 1)'),
+    ('bag_recorder', ['-p', 'bag:={file}'], 'bag_recorder: parameter bag: '),
+])
+def test_every_node_rejects_a_bad_parameter_in_one_line(ros_env, tmp_path, exe, args, expect):
+    from conftest import REPO
+
+    six = REPO / 'config' / 'six_node.yaml'
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(six.read_text().replace('weights: paper', 'weights: inverse'))
+    file = tmp_path / 'a_file'
+    file.write_text('not a directory')
+    args = [a.format(six=six, bad=bad, file=file) for a in args]
+    proc = subprocess.run([str(VENV_BIN / exe), '--ros-args', *args],
+                          env=ros_env, capture_output=True, text=True, timeout=30)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and expect in lines[0], proc.stderr
