@@ -43,10 +43,9 @@ import threading  # noqa: E402
 import time  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import emit  # noqa: E402
+from _report import emit, proc_stat, proc_table  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-CLK_TCK = os.sysconf('SC_CLK_TCK')
 
 MISSED_TARGET = 0.01  # missed-tick rate below 1 %
 RATIO_TARGET = 0.8  # sustained agent-ticks/s >= 0.8 of the bare baseline's
@@ -110,39 +109,13 @@ def _children_cpu_s() -> float:
 
 # -- /proc watching of a process tree ---------------------------------------------------
 
-def _proc_table() -> dict[int, int]:
-    """pid -> ppid of every process."""
-    out = {}
-    for d in os.listdir('/proc'):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f'/proc/{d}/stat') as f:
-                s = f.read()
-        except OSError:
-            continue
-        rest = s[s.rindex(')') + 2:].split()
-        out[int(d)] = int(rest[1])
-    return out
+_proc_table = proc_table
 
 
 def _proc_cpu_rss(pid: int) -> tuple[float, float] | None:
     """(utime + stime seconds, VmHWM MiB) of a live process, None when gone."""
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            s = f.read()
-        with open(f'/proc/{pid}/status') as f:
-            status = f.read()
-    except OSError:
-        return None
-    rest = s[s.rindex(')') + 2:].split()
-    cpu = (int(rest[11]) + int(rest[12])) / CLK_TCK
-    hwm = 0.0
-    for line in status.splitlines():
-        if line.startswith('VmHWM:'):
-            hwm = int(line.split()[1]) / 1024
-            break
-    return cpu, hwm
+    got = proc_stat(pid)
+    return None if got is None else (got[0], got[2])
 
 
 def _cmdline(pid: int) -> str:

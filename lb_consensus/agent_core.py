@@ -536,7 +536,9 @@ class AgentCore:
                 if q < 0:
                     self.counters['work_clipped'] += 1
                 self.fluid_q = max(q, 0.0)
-        for requester, _, work in self._requests:
+        for requester, tick, work in self._requests:
+            if tick < t - cfg.max_delay - 2:
+                continue  # a stale pull (a restarted agent hears the requesters' history)
             cap = self._request_cap(requester, out.step_size)
             if work > cap:
                 self.counters['requests_capped'] += 1

@@ -328,12 +328,11 @@ def _run(args: argparse.Namespace) -> int:
                   f'{(start_ns - node.get_clock().now().nanoseconds) / 1e9:+.1f} s')
         else:
             # who reads lb/control: every agent (or the one host of each agent_host process),
-            # the topology manager and the job source here, and at least the topology
-            # manager of each other host
+            # the topology manager, the job source and the recorder here, and at least the
+            # topology manager of each other host
             hosts = len([k for k in procs if k.startswith('agents_')])
             here = hosts if hosts else len(agents)
-            expected = here + len(procs) - len(agents) - int(bag is not None) \
-                + (args.hosts - 1)
+            expected = here + len(procs) - len(agents) + (args.hosts - 1)
             _wait_for_discovery(node, executor, scenario, recorder=bag is not None,
                                 expected_control=expected, managers=args.hosts,
                                 timeout=timeout, procs=procs)

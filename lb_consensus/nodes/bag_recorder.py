@@ -14,13 +14,15 @@ recording until nothing has arrived for ``quiet_period`` s (default 1.0), at mos
 ``DRAIN_MAX_S`` more, then closes the bag and exits by itself; so a recorder that fell behind
 under load still takes everything the writers keep for it).
 
-QoS: the history of LOAD_QOS for the periodic load/delay/completed topics and of CONTROL_QOS
+QoS: the history of LOAD_QOS for the periodic load and delay topics and of CONTROL_QOS
 for the others (nodes/qos.py), with a depth of at least MIN_DEPTH; reliable and
 transient-local are requested where every publisher offers them (so lb/control, published once
 by the launcher, and the latest loads reach a recorder started later), volatile / best effort
 otherwise: a request stricter than one publisher's offer would not match it at all. A topic
 is subscribed once it has a publisher (whose offered QoS then goes into the bag's metadata).
-Executor: SingleThreadedExecutor (measured: 10,000 msg/s over 20 topics, all recorded).
+Executor: SingleThreadedExecutor (measured: 10,000 msg/s over 20 topics, all recorded); each
+callback also takes what else is queued on its topic (up to DRAIN_BATCH), so the busiest topic
+does not fall behind the others.
 """
 
 from __future__ import annotations
@@ -44,8 +46,9 @@ RECORDED_PACKAGES = (INTERFACE_PACKAGE, 'std_msgs')
 # topics (LOAD_QOS keeps 4, which a recorder at 1000s msg/s overruns); depth does not take
 # part in QoS matching, so a deeper queue changes nothing for the publishers.
 MIN_DEPTH = 1000
-_PERIODIC_SUFFIXES = ('/load', '/delay', '/completed')  # lb/agent_<i>/{load,delay,completed}
+_PERIODIC_SUFFIXES = ('/load', '/delay')  # lb/agent_<i>/{load,delay}
 DRAIN_MAX_S = 30.0  # after the run, at most this long waiting for the stream to go quiet
+DRAIN_BATCH = 200  # messages of one topic taken per callback, beyond the one it was given
 
 
 def _qos_to_bag(profile: QoSProfile):
@@ -175,14 +178,26 @@ class BagRecorder(Node):
         except BagError as err:
             return str(err)
         write = self.writer.write
+        sub: list = []
 
         def on_message(data: bytes, info: dict, topic: str = topic) -> None:
             # Hot path: no deserialization; the middleware's receive stamp, else now.
-            if not self._closed:
-                write(topic, data, info.get('received_timestamp') or time.time_ns())
-                self._last_message_ns = time.monotonic_ns()
+            if self._closed:
+                return
+            write(topic, data, info.get('received_timestamp') or time.time_ns())
+            # The executor takes one message per ready subscription per wait: a topic busier
+            # than the wait rate (lb/arrival_ack under load) would fall behind until its
+            # reader queue overflows. Take what else is queued on this topic now.
+            handle = sub[0].handle
+            for _ in range(DRAIN_BATCH):
+                with handle:
+                    got = handle.take_message(msg_class, True)
+                if got is None:
+                    break
+                write(topic, got[0], got[1].get('received_timestamp') or time.time_ns())
+            self._last_message_ns = time.monotonic_ns()
 
-        self.create_subscription(msg_class, topic, on_message, qos, raw=True)
+        sub.append(self.create_subscription(msg_class, topic, on_message, qos, raw=True))
         self.get_logger().info(f'recording {topic} [{msgtype}]')
         return ''
 

@@ -157,8 +157,10 @@ class LoadAgent(Node):
         jobs = cfg.mode == 'jobs'
         arrivals = self.scenario.arrivals.kind != 'none'
         # only the endpoints this run uses: discovery cost grows with their number
+        # completions are part of the job ledger: kept like transfers (CONTROL_QOS), so a
+        # recorder that matches a restarted agent late still gets them
         self._pub_done = self.create_publisher(JobsCompleted, topics.completed_topic(i),
-                                               LOAD_QOS) if jobs else None
+                                               CONTROL_QOS) if jobs else None
         self._pub_arrival_ack = self.create_publisher(
             ArrivalAck, topics.ARRIVAL_ACK_TOPIC, CONTROL_QOS) if arrivals else None
         self._pubs: dict[tuple[type, str], Any] = {}
