@@ -20,6 +20,7 @@ alpha and weights describe a one-agent view (links always open, no noise or dela
 from __future__ import annotations
 
 from collections import deque
+import dataclasses
 import json
 import sys
 import time
@@ -114,6 +115,8 @@ class LoadAgent(Node):
                 self.scenario = self._scenario_from_parameters()
             cfg = AgentConfig.from_scenario(self.scenario, self.agent_id, mode=mode or None,
                                             retry_ticks=retry, redistribution=redistribution)
+            if not path:  # a one-agent view: the neighbours' productivities are not known
+                cfg = dataclasses.replace(cfg, productivities=())
         except ScenarioError as err:
             raise ParameterError(str(err)) from None
         self.mode = cfg.mode
