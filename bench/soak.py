@@ -27,13 +27,13 @@ the source sends a tick's batch a quarter tick early), as if the run had ended a
 cut. The final check takes the closed bag whole. Memory is flat when the fitted growth
 after the warm-up is under ``FLAT_MIB``.
 
-The bag recorder is the instrument, and on a shared 2-core machine it starves: it then
-falls behind and its DDS reader queues (keep-last 1000) overflow on lb/arrival_ack, and the
-ledger reports the jobs of the lost acks as "from nowhere" (measured, 3-minute runs at a
-load average of 5-12: a third of the acks missing, also in the closed bag). So once
-discovery is done every thread of the recorder gets nice ``--recorder-nice`` (default -10;
-needs CAP_SYS_NICE, else a warning and the run goes on unchanged); the agents, topology
-manager and job source keep their priority. The final check also compares what the bag
+The bag recorder is the instrument. Before it took everything queued on a topic in each
+callback, a starved recorder fell behind on lb/arrival_ack until its reader queue
+(keep-last 1000) overflowed, and the ledger reported the jobs of the lost acks as "from
+nowhere" (3-minute runs at a load average of 5-12: a third of the acks missing, also in the
+closed bag). ``--recorder-nice N`` (default 0: leave it) still gives every thread of the
+recorder nice N once discovery is done (needs CAP_SYS_NICE, else a warning); the 30-minute
+figures in bench/README.md were measured at -10, before that fix. The final check also compares what the bag
 holds with what the nodes say they sent (loads, transfers, arrival batches).
 """
 
@@ -482,8 +482,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--interval', type=float, help='seconds between ledger checks '
                     '(default 60, a tenth of the soak when shorter)')
     ap.add_argument('--tick-period', type=float, default=0.2)
-    ap.add_argument('--recorder-nice', type=int, default=-10, metavar='N',
-                    help='nice value for the bag recorder (default -10; 0: leave it)')
+    ap.add_argument('--recorder-nice', type=int, default=0, metavar='N',
+                    help='nice value for the bag recorder (default 0: leave it)')
     ap.add_argument('--keep', action='store_true', help='keep the bag and the logs')
     ap.add_argument('--check', help=argparse.SUPPRESS)
     ap.add_argument('--live', action='store_true', help=argparse.SUPPRESS)
