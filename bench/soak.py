@@ -33,7 +33,9 @@ callback, a starved recorder fell behind on lb/arrival_ack until its reader queu
 nowhere" (3-minute runs at a load average of 5-12: a third of the acks missing, also in the
 closed bag). ``--recorder-nice N`` (default 0: leave it) still gives every thread of the
 recorder nice N once discovery is done (needs CAP_SYS_NICE, else a warning); the 30-minute
-figures in bench/README.md were measured at -10, before that fix. The final check also compares what the bag
+figures in bench/README.md were measured at -10, before that fix.
+
+The final check also compares what the bag
 holds with what the nodes say they sent (loads, transfers, arrival batches).
 """
 
