@@ -301,6 +301,9 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
         'err_peak': float(err[fault_at:].max()) if T > fault_at else None,
         'err_final': float(err[-1]),
         'ticks_back_to_eps': recovery_ticks(err, fault_end, eps),
+        # and how much of the rest of the run it stays there
+        'share_within_eps_after': round(float(np.mean(err[fault_end:] <= eps)), 3)
+        if T > fault_end else None,
         'missing_agent_ticks': run.missing_ticks,
     }
     if case == 'kill_no_restart':
@@ -370,17 +373,18 @@ def led_unacked(run) -> int:
 
 def _table(results: list[dict]) -> str:
     head = ('| case | injected | completed | queued | in flight | journal | lost | duplicated '
-            '| fault ticks | back to ε (ticks) | passed |')
-    rows = [head, '|' + '---|' * 11]
+            '| fault ticks | back to ε (ticks) | within ε after | passed |')
+    rows = [head, '|' + '---|' * 12]
     for r in results:
         if 'skipped' in r:
-            rows.append(f'| {r["case"]} | skipped: {r["skipped"]} |' + ' |' * 9)
+            rows.append(f'| {r["case"]} | skipped: {r["skipped"]} |' + ' |' * 10)
             continue
         span = (f'{r["fault_tick"]}–{r["fault_end_tick"]}' if r['fault_tick'] is not None
                 else 'whole run' if r['case'] == 'loss_dup' else '—')
         rows.append(f'| {r["case"]} | {r["jobs_injected"]} | {r["completed"]} | {r["queued"]} '
                     f'| {r["in_flight"]} | {r.get("held_by_dead_journal", "—")} | {r["lost"]} '
                     f'| {r["duplicated"]} | {span} | {r["ticks_back_to_eps"]} '
+                    f'| {100 * (r["share_within_eps_after"] or 0):.0f} % '
                     f'| {"yes" if r["passed"] else "NO"} |')
     return '\n'.join(rows)
 
