@@ -243,7 +243,9 @@ class BagRecorder(Node):
 def main(args: list[str] | None = None) -> int:
     # run_node spins a SingleThreadedExecutor: rclpy 7.1.6's EventsExecutor ignores SIGINT
     # and SIGTERM (measured: the process had to be killed), and the bag must be closed
-    return run_node('bag_recorder', BagRecorder, done=lambda node: node.done, args=args)
+    # the bag is closed first: the exit watchdog of run_node must not cut its summary short
+    return run_node('bag_recorder', BagRecorder, done=lambda node: node.done,
+                    at_exit=lambda node: node.close(), args=args)
 
 
 if __name__ == '__main__':

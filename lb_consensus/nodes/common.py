@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
 import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -14,7 +16,7 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor
 
 __all__ = ['ParameterError', 'declare', 'declare_scenario', 'stamp_to_ns', 'ns_to_stamp',
-           'RunClock', 'run_node', 'flush_publishers']
+           'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog']
 
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long the reliable readers get to acknowledge the rest
 
@@ -149,6 +151,23 @@ def flush_publishers(nodes, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
     return ok
 
 
+def exit_watchdog(name: str, seconds: float = FLUSH_TIMEOUT_S + 5.0) -> threading.Timer:
+    """Leave the process (exit code 0) if shutting down takes longer than ``seconds``.
+
+    Everything that matters is done before: the journal commits at every tick, the summary
+    is printed. Measured once: a Fast DDS writer whose reader was SIGKILLed (the job source)
+    kept an agent from exiting for more than 15 s after its last tick.
+    """
+    def leave() -> None:
+        print(f'{name}: shutting down took more than {seconds:.0f} s; leaving', file=sys.stderr,
+              flush=True)
+        os._exit(0)
+    timer = threading.Timer(seconds, leave)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], bool] = None,
              grace_s: Callable[[Node], float] = lambda node: 0.0,
              at_exit: Callable[[Node], Any] = None, args=None) -> int:
@@ -175,6 +194,7 @@ def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], boo
         if node is not None:
             if at_exit:
                 at_exit(node)
+            exit_watchdog(name)
             flush_publishers([node])
             node.destroy_node()
         rclpy.try_shutdown()
