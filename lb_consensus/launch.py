@@ -1,21 +1,20 @@
 """lb-launch: run a scenario over DDS, one OS process per agent, and record it.
 
 ``lb-launch CONFIG [--duration S] [--bag DIR] [--agents-per-process K] [--mode paper|jobs]
-[--tick-period P] [--no-redistribution] [--restart] [--kill NAME@S] [--agents LO-HI
-[--hosts H | --secondary]]`` starts the agents (``load_agent``; with K > 1, ``agent_host``
-with K agents per process), the ``topology_manager``, the ``job_source`` and, with ``--bag``,
-the ``bag_recorder``, each with the command line ``ros2 run lb_consensus <exe> --ros-args ...``
-would use (printed). With ``--restart`` every agent and the job source journal their state
-(``journal_dir``) and one that dies is started again from it; ``--kill NAME@S`` SIGKILLs
-child NAME S seconds after tick 0 (a crash on purpose); ``--fault-drop`` /
-``--fault-duplicate`` make the agents lose or double incoming transfers, requests and
-acknowledgements. Several hosts: each runs one launcher with its share of the agents
-(``--agents``) and its own topology manager (they all draw the same links from the seed);
-the primary also runs the job source and starts the run, the others (``--secondary``) wait
-for its RunControl. It waits until every agent hears its neighbours and the
-recorder hears everyone, then publishes the RunControl
-that fixes tick 0 half a second ahead: every node ticks at start + t * period on its own
-clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
+[--tick-period P] [--no-redistribution] [--restart | --journal] [--kill NAME@S]
+[--agents LO-HI [--hosts H | --secondary]]`` starts the agents (``load_agent``; with K > 1,
+``agent_host`` with K agents per process), the ``topology_manager``, the ``job_source`` and,
+with ``--bag``, the ``bag_recorder``, each with the command line ``ros2 run lb_consensus
+<exe> --ros-args ...`` would use (printed). With ``--restart`` every agent and the job
+source journal their state (``journal_dir``) and one that dies is started again from it
+(``--journal``: journals, no restarts); ``--kill NAME@S`` SIGKILLs child NAME S seconds
+after tick 0 (a crash on purpose); ``--fault-drop`` / ``--fault-duplicate`` make the agents
+lose or double incoming transfers, requests and acknowledgements. Several hosts: each runs
+one launcher with its share of the agents (``--agents``) and its own topology manager (they
+all draw the same links from the seed); the primary also runs the job source and starts the
+run, the others (``--secondary``) wait for its RunControl. It waits until every agent hears
+its neighbours and the recorder hears everyone, then publishes the RunControl that fixes
+tick 0 half a second ahead: every node ticks at start + t * period on its own clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
 stops the rest, closes the bag, prints where it is and a table of the agents, and exits
 non-zero if any child failed. Output (child logs, the agents' summaries) goes next to the
 bag, or to runs/launch/<scenario> without one.
