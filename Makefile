@@ -80,7 +80,7 @@ bench-sim: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_sim.py --out runs/bench/sim.json
 
 # The fault scenarios over real DDS (the partition needs root for network namespaces):
-# a JSON table on stdout, runs/faults/faults.{json,md,png}. About 6 minutes.
+# a JSON table on stdout, runs/faults/faults.{json,md,png}. About 5 minutes.
 faults: setup
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) OPENBLAS_NUM_THREADS=1 $(VENV)/bin/lb-faults --out runs/faults $(FAULTS_ARGS)
 
