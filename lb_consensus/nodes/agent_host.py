@@ -124,11 +124,12 @@ def main(argv: list[str] | None = None) -> int:
         for node in nodes:
             if node.print_summary:
                 print(json.dumps(node.summary()), flush=True)
-        exit_watchdog('agent_host')
+        watchdog = exit_watchdog('agent_host')
         flush_publishers(nodes)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+        watchdog.cancel()
 
 
 if __name__ == '__main__':

@@ -191,10 +191,13 @@ def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], boo
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     finally:
+        watchdog = None
         if node is not None:
             if at_exit:
                 at_exit(node)
-            exit_watchdog(name)
+            watchdog = exit_watchdog(name)
             flush_publishers([node])
             node.destroy_node()
         rclpy.try_shutdown()
+        if watchdog is not None:
+            watchdog.cancel()
