@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from lb_consensus.launch import executable, LaunchError
 from lb_consensus.scenario import load_scenario, ScenarioError
 
 __all__ = ['CASES', 'main', 'run_case', 'recovery_ticks', 'rms_deviation']
@@ -80,11 +81,6 @@ def recovery_ticks(err: np.ndarray, after: int, eps: float, hold: int = HOLD) ->
 
 # -- running ------------------------------------------------------------------------------------
 
-def _exe(name: str) -> str:
-    here = Path(sys.executable).parent / name
-    return str(here) if here.exists() else name
-
-
 class _Launch:
     """An lb-launch child whose output is kept, and the moment it printed tick 0."""
 
@@ -92,7 +88,7 @@ class _Launch:
         self.log = log
         self.lines: list[str] = []
         self.tick0: float | None = None  # time.monotonic() of tick 0
-        self.proc = subprocess.Popen([*prefix, _exe('lb-launch'), *args], env=env,
+        self.proc = subprocess.Popen([*prefix, executable('lb-launch'), *args], env=env,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -219,7 +215,7 @@ def _partition(work: Path, common: list[str], env: dict, *, fault_at: int, fault
     finally:
         _netns('down', '--prefix', prefix, check=False)
     merged = work / 'bag'
-    proc = subprocess.run([_exe('lb-bag'), 'merge', str(merged), str(work / 'bag_a'),
+    proc = subprocess.run([executable('lb-bag'), 'merge', str(merged), str(work / 'bag_a'),
                            str(work / 'bag_b')], capture_output=True, text=True, timeout=120)
     if proc.returncode != 0:
         raise FaultError(f'partition: lb-bag merge failed: {proc.stderr.strip()}')
@@ -362,11 +358,8 @@ def _source_check(run, sim) -> dict[str, Any]:
             'skipped_jobs': int(len(np.setdiff1d(due, uniq))),
             'jobs_under_two_batch_ids': int(sum(len(v) > 1 for v in by_batch.values())),
             'batches_sent': int(len(A['batch_id'])),
-            'batches_unacked': led_unacked(run)}
-
-
-def led_unacked(run) -> int:
-    return int(len(np.setdiff1d(run.arrivals['batch_id'], run.arrival_acks['batch_id'])))
+            'batches_unacked': int(len(np.setdiff1d(A['batch_id'],
+                                                    run.arrival_acks['batch_id'])))}
 
 
 # -- report -------------------------------------------------------------------------------------
@@ -452,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
                   f'injected {r["jobs_injected"]}, lost {r["lost"]}, duplicated '
                   f'{r["duplicated"]}, back to eps in {r["ticks_back_to_eps"]} ticks, '
                   f'{r["wall_s"]} s'), file=sys.stderr, flush=True)
-    except (FaultError, ScenarioError) as err:
+    except (FaultError, LaunchError, ScenarioError) as err:
         print(f'lb-faults: {err}', file=sys.stderr)
         return 2
     (args.out / 'faults.json').write_text(json.dumps(results, indent=2))

@@ -27,7 +27,7 @@ import numpy as np
 from rclpy.node import Node
 
 from lb_consensus import topics
-from lb_consensus.nodes.common import exit_watchdog, flush_publishers, ParameterError
+from lb_consensus.nodes.common import ParameterError, shut_down
 from lb_consensus.nodes.load_agent import LoadAgent
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
 
@@ -124,12 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         for node in nodes:
             if node.print_summary:
                 print(json.dumps(node.summary()), flush=True)
-        watchdog = exit_watchdog('agent_host')
-        flush_publishers(nodes)
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        watchdog.cancel()
+        shut_down('agent_host', nodes)
 
 
 if __name__ == '__main__':

@@ -16,7 +16,7 @@ from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor
 
 __all__ = ['ParameterError', 'declare', 'declare_scenario', 'stamp_to_ns', 'ns_to_stamp',
-           'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog']
+           'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
 
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long the reliable readers get to acknowledge the rest
 
@@ -168,6 +168,17 @@ def exit_watchdog(name: str, seconds: float = FLUSH_TIMEOUT_S + 5.0) -> threadin
     return timer
 
 
+def shut_down(name: str, nodes: list[Node]) -> None:
+    """The end of a node process: flush the publishers, destroy the nodes, shut rclpy down,
+    under the exit watchdog."""
+    watchdog = exit_watchdog(name)
+    flush_publishers(nodes)
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown()
+    watchdog.cancel()
+
+
 def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], bool] = None,
              grace_s: Callable[[Node], float] = lambda node: 0.0,
              at_exit: Callable[[Node], Any] = None, args=None) -> int:
@@ -191,13 +202,6 @@ def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], boo
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     finally:
-        watchdog = None
-        if node is not None:
-            if at_exit:
-                at_exit(node)
-            watchdog = exit_watchdog(name)
-            flush_publishers([node])
-            node.destroy_node()
-        rclpy.try_shutdown()
-        if watchdog is not None:
-            watchdog.cancel()
+        if node is not None and at_exit:
+            at_exit(node)
+        shut_down(name, [node] if node is not None else [])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -145,16 +146,30 @@ def _start_recorder(bag, env, *params):
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp_path):
-    bag = tmp_path / 'killed'
+@contextlib.contextmanager
+def _load_publisher_and_recorder(ros_context, ros_env, bag, flush_period: str):
+    """A LoadStamped publisher of agent 0 and a recorder process that hears it."""
     node = Node('agent_0', context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
     pub = node.create_publisher(msgs.LoadStamped, load_topic(0), CONTROL_QOS)
-    proc = _start_recorder(bag, ros_env, '-p', 'flush_period:=0.2')
+    proc = _start_recorder(bag, ros_env, '-p', f'flush_period:={flush_period}')
     try:
         assert spin_until(executor, lambda: pub.get_subscription_count() > 0
                           or proc.poll() is not None, timeout=30.0)
+        yield executor, pub, proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        executor.shutdown()
+        node.destroy_node()
+
+
+def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp_path):
+    bag = tmp_path / 'killed'
+    with _load_publisher_and_recorder(ros_context, ros_env, bag, '0.2') as (executor, pub,
+                                                                           proc):
         assert proc.poll() is None, proc.communicate()
         flushed = 200
         _publish_loads(executor, pub, range(flushed), 0.002)
@@ -162,12 +177,7 @@ def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp
         _publish_loads(executor, pub, range(flushed, flushed + 100), 0.0)  # may be lost
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
         proc.communicate()
-        executor.shutdown()
-        node.destroy_node()
 
     assert not bags.is_complete(bag)
     report = bags.reindex(bag)
@@ -180,24 +190,11 @@ def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp
 
 def test_recorder_process_closes_the_bag_on_sigint(ros_context, ros_env, tmp_path):
     bag = tmp_path / 'clean'
-    node = Node('agent_0', context=ros_context)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(node)
-    pub = node.create_publisher(msgs.LoadStamped, load_topic(0), CONTROL_QOS)
-    proc = _start_recorder(bag, ros_env, '-p', 'flush_period:=5')
-    try:
-        assert spin_until(executor, lambda: pub.get_subscription_count() > 0
-                          or proc.poll() is not None, timeout=30.0)
+    with _load_publisher_and_recorder(ros_context, ros_env, bag, '5') as (executor, pub, proc):
         _publish_loads(executor, pub, range(50), 0.002)
         spin_until(executor, lambda: False, timeout=0.5)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        executor.shutdown()
-        node.destroy_node()
     assert proc.returncode == 0, err
     assert f'to {bag}' in out and f'/{load_topic(0)}: 50' in out, out
     assert bags.is_complete(bag)  # no flush happened: close wrote everything
