@@ -15,12 +15,13 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 	scripts/build_msgs.py
 PKG_SOURCES := setup.py setup.cfg package.xml
 
-.PHONY: help setup test demo colcon-check clean lock bench-sim bench-ros bench-analyze paper \
+.PHONY: help setup test test-stress demo colcon-check clean lock bench-sim bench-ros bench-analyze paper \
 	faults soak security-check
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
 	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
+	@echo 'make test-stress   the tests (STRESS_TESTS=...) STRESS_N times with every core busy'
 	@echo 'make demo          set up, run six agents over DDS with a bag, analyse it (runs/demo/)'
 	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
 	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
@@ -60,6 +61,14 @@ $(STAMPS)/pkg: $(PKG_SOURCES) $(STAMPS)/msgs
 test: setup
 	@echo "test: ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) ROS_AUTOMATIC_DISCOVERY_RANGE=$$ROS_AUTOMATIC_DISCOVERY_RANGE"
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(PY) -m pytest $(PYTEST_ARGS)
+
+# The suite, or a subset (STRESS_TESTS='test/nodes/test_system.py -k ledger'), STRESS_N times
+# in a row beside one busy loop per core (STRESS_BUSY to change); logs in runs/stress/.
+STRESS_N ?= 1
+STRESS_BUSY ?= $(shell nproc)
+STRESS_TESTS ?=
+test-stress: setup
+	scripts/test_stress.sh -n $(STRESS_N) -b $(STRESS_BUSY) $(STRESS_TESTS)
 
 # The main job: the six-node scenario over DDS (jobs moved between agent processes),
 # recorded, then analysed against the theory. Output: runs/demo/ (report.html, report.md).
