@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import signal
+import sqlite3
 import subprocess
+import time
 
 import pytest
 
@@ -37,33 +42,51 @@ def test_launch_then_analyze(ros_env, tmp_path):
     assert led['balanced'], led['problems'][:5] + led['listed']['lost'][:5]
 
 
-def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
-    import os
-    import signal
-    import time
+def journal_tick(path) -> int | None:
+    """The last tick an agent committed to its journal (None before its first commit)."""
+    if not path.exists():
+        return None
+    try:
+        with contextlib.closing(sqlite3.connect(f'file:{path}?mode=ro', uri=True)) as db:
+            row = db.execute('SELECT tick FROM state WHERE id = 1').fetchone()
+    except sqlite3.Error:  # the agent is creating it
+        return None
+    return None if row is None else int(row[0])
 
+
+def find_agent(name: str, under) -> int | None:
+    """The pid of the load_agent process ``name`` started for this test's run."""
+    for pid in os.listdir('/proc'):
+        try:
+            cmd = open(f'/proc/{pid}/cmdline', 'rb').read().split(b'\0')
+        except OSError:
+            continue
+        if f'__node:={name}'.encode() in cmd and any(str(under).encode() in c for c in cmd):
+            return int(pid)
+    return None
+
+
+def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
     bag = tmp_path / 'bag'
+    ticks, kill_at = 120, 30
+    journal = tmp_path / 'bag.logs' / 'journal' / 'agent_2.sqlite'
     launch = subprocess.Popen([str(VENV_BIN / 'lb-launch'),
                                str(REPO / 'config' / 'six_node_arrivals.yaml'), '--mode', 'jobs',
-                               '--duration', '12', '--tick-period', '0.1', '--restart',
-                               '--bag', str(bag)], env=ros_env, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
+                               '--duration', str(ticks / 10), '--tick-period', '0.1',
+                               '--restart', '--bag', str(bag)], env=ros_env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        victim = None
-        deadline = time.monotonic() + 60
-        while victim is None and time.monotonic() < deadline:
-            time.sleep(0.5)
-            for pid in os.listdir('/proc'):
-                try:
-                    cmd = open(f'/proc/{pid}/cmdline', 'rb').read().split(b'\0')
-                except OSError:
-                    continue
-                if b'__node:=load_agent_2' in cmd and f'bag:={bag}'.encode() not in cmd \
-                        and any(str(tmp_path).encode() in c for c in cmd):
-                    victim = int(pid)
-        assert victim is not None, 'agent 2 never started'
-        # let it tick (discovery is a few seconds), then SIGKILL it mid-run
-        time.sleep(8)
+        # kill it mid-run: once its journal holds tick kill_at (discovery takes what it takes)
+        deadline, tick = time.monotonic() + 120, None
+        while time.monotonic() < deadline and launch.poll() is None:
+            tick = journal_tick(journal)
+            if tick is not None and tick >= kill_at:
+                break
+            time.sleep(0.05)
+        victim = find_agent('load_agent_2', tmp_path)
+        assert tick is not None and tick >= kill_at and victim is not None, \
+            f'agent 2 did not reach tick {kill_at} (journal: tick {tick}, pid {victim})'
+        assert tick < ticks - 40, f'agent 2 was at tick {tick} already: not mid-run'
         os.kill(victim, signal.SIGKILL)
         out, _ = launch.communicate(timeout=120)
     finally:
@@ -72,7 +95,6 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
             launch.communicate()
     assert launch.returncode == 0, out[-3000:]
     assert 'agent_2 exited with code -9; restarting it from its journal' in out
-    from lb_consensus import analysis
     ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.analysis_cli', str(bag),
                           '--out', str(tmp_path / 'analysis'), '--json'],
                          capture_output=True, text=True, timeout=120)
@@ -81,8 +103,6 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
     led = data['ledger']
     assert led['bag_complete'] and led['balanced'], led['problems'][:5]
     assert 'agent 2' in ana.stderr  # the gap while it was down shows as missing ticks
-    assert analysis is not None
-
 
 
 def test_lost_and_duplicated_transfers_and_acks_still_exactly_once(ros_env, tmp_path):

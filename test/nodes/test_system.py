@@ -18,13 +18,13 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from lb_consensus import topics  # noqa: E402
+from lb_consensus import theory, topics  # noqa: E402
 from lb_consensus.nodes.common import ns_to_stamp  # noqa: E402
 from lb_consensus.nodes.job_source import JobSource  # noqa: E402
 from lb_consensus.nodes.load_agent import LoadAgent  # noqa: E402
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS  # noqa: E402
 from lb_consensus.nodes.topology_manager import TopologyManager  # noqa: E402
-from lb_consensus.scenario import load_scenario  # noqa: E402
+from lb_consensus.scenario import load_scenario, parse_scenario  # noqa: E402
 
 pytestmark = pytest.mark.ros
 SIX = REPO / 'config' / 'six_node.yaml'
@@ -77,19 +77,33 @@ class System:
     def start(self, ticks: int) -> None:
         expected = len(self.nodes) - 1
         assert spin_until(self.executor,
-                          lambda: self._control.get_subscription_count() >= expected, 15.0)
+                          lambda: self._control.get_subscription_count() >= expected, 60.0), \
+            f'{self._control.get_subscription_count()} of {expected} nodes discovered in 60 s'
         start = self.ctl.get_clock().now().nanoseconds + int(0.3e9)
         self._control.publish(RunControl(start_time=ns_to_stamp(start),
                                          tick_period=self.period, ticks=ticks))
 
-    def run(self, ticks: int, *, slack: float = 20.0) -> None:
+    def run(self, ticks: int, *, slack: float = 60.0) -> None:
+        """Start a run of ``ticks`` and spin until every agent has done them."""
         self.start(ticks)
         ok = spin_until(self.executor, lambda: all(a.done for a in self.agents),
                         0.3 + ticks * self.period + slack)
         assert ok, f'agents did not finish {ticks} ticks in time'
-        end = time.monotonic() + 5 * self.period + 0.3  # last acks
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.02)
+
+    def in_flight(self) -> list[int]:
+        """Jobs in transfers that their receiver has not applied yet."""
+        return [j for a in self.agents for tid, (rcv, ids) in a.core.pending_transfers().items()
+                if not self.agents[rcv].core.has_applied(a.agent_id, tid) for j in ids]
+
+    def settled(self) -> bool:
+        """Every arrival batch acknowledged and every transfer applied by its receiver."""
+        return not (self.source and self.source.pending) and not self.in_flight()
+
+    def settle(self, timeout: float = 60.0) -> None:
+        """Spin until the run's last messages are through (the source keeps resending)."""
+        assert spin_until(self.executor, self.settled, timeout), (
+            f'not settled in {timeout:.0f} s: {len(self.source.pending) if self.source else 0}'
+            f' arrival batches unacknowledged, {len(self.in_flight())} jobs in transfers')
 
     def loads(self) -> np.ndarray:
         return np.array([a.core.queue_length / a.core.p for a in self.agents])
@@ -113,15 +127,50 @@ def system_factory(ros_context):
         s.close()
 
 
+def usage_fractions(s: System, ticks: int) -> np.ndarray:
+    """Per agent, the measurements its steps used over those its open links offered.
+
+    A phase that runs late (a busy machine) can find a neighbour's load older than d_max:
+    the step then goes without it, as if the link were closed in that tick.
+    """
+    prob = theory.link_probabilities(s.scenario)
+    offered = prob.sum(axis=1) * ticks
+    used = np.array([a.core.counters['measurements_used'] for a in s.agents], dtype=float)
+    return np.clip(used / offered, 0.05, 1.0)
+
+
+def ticks_to_eps(path: Path, eps: float, fractions: np.ndarray | None = None) -> int:
+    """The averaged model's T(eps) in ticks (x* = mean x0), with each agent's in-links
+    thinned by ``fractions`` (the share of measurements that reached its steps in time)."""
+    raw = yaml.safe_load(path.read_text())
+    if fractions is not None:
+        raw['links']['edges'] = [[j, i, p * float(fractions[i])]
+                                 for j, i, p in raw['links']['edges']]
+    report = theory.analyse(parse_scenario(raw), eps=(eps,), variants=('protocol',))
+    (entry,) = [e for e in report['variants']['protocol']['T'] if e['x_star'] == 'mean_x0']
+    return int(entry['T_first_tick'])
+
+
 def test_six_agents_reach_eps_consensus(system_factory):
-    s = system_factory(SIX, mode='paper', period=0.02)
+    # A tick of 50 ms: late phases stay rare on a busy 2-core machine; those that happen
+    # thin the links, and the bound below is the model's for the links as they were used.
+    ticks = 250
+    s = system_factory(SIX, mode='paper', period=0.05)
     x0 = s.loads()
-    s.run(150)
+    s.run(ticks)
     x = s.loads()
     assert np.abs(x0 - x0.mean()).max() > 2000
-    # the simulator's mean-square floor is ~0.35 (noise, delays); 150 ticks > T(1) = 103
-    assert np.abs(x - x.mean()).max() ** 2 < 10.0, x
-    assert all(a.tick == 149 for a in s.agents)
+    assert all(a.tick == ticks - 1 for a in s.agents)
+    nominal = ticks_to_eps(SIX, 1.0)
+    fractions = usage_fractions(s, ticks)
+    allowed = ticks_to_eps(SIX, 1.0, fractions)
+    late = [a.clock.missed for a in s.agents]
+    assert 50 < nominal <= allowed
+    assert allowed < ticks, (f'too few measurements in time for the model to promise '
+                             f'consensus in {ticks} ticks: used {fractions.round(2)}, late '
+                             f'phases {late}, T(1) {allowed} ticks ({nominal} on time)')
+    # the simulator's mean-square floor is ~0.35 (noise, delays); eps = 1 < 10
+    assert np.abs(x - x.mean()).max() ** 2 < 10.0, (x, fractions.round(2), late, allowed)
 
 
 def test_jobs_ledger_balances_exactly_with_arrivals(system_factory, tmp_path):
@@ -133,14 +182,15 @@ def test_jobs_ledger_balances_exactly_with_arrivals(system_factory, tmp_path):
     s = system_factory(path, mode='jobs', period=0.02)
     initial = sum(len(a.core.queue) for a in s.agents)
     s.run(120)
+    # the agents have stopped; the source resends until every batch is acknowledged and
+    # the receivers apply what is still on the way
+    s.settle()
     queued = [j for a in s.agents for j in a.core.queue.ids()]
-    in_flight = [j for a in s.agents for tid, (rcv, ids) in a.core.pending_transfers().items()
-                 if not s.agents[rcv].core.has_applied(a.agent_id, tid) for j in ids]
     completed = sum(a.core.counters['jobs_completed'] for a in s.agents)
     emitted = s.source.stats['jobs']
     assert emitted == s.source.jobs.count > 250  # every generated job was emitted
-    assert len(set(queued + in_flight)) == len(queued) + len(in_flight), 'a job twice'
-    assert len(queued) + len(in_flight) + completed == initial + emitted, 'a job lost'
+    assert len(set(queued)) == len(queued), 'a job twice'
+    assert len(queued) + completed == initial + emitted, 'a job lost'
     assert sum(a.core.counters['jobs_sent'] for a in s.agents) > 20
     assert s.source.stats['acked'] == s.source.stats['batches']
 
@@ -187,14 +237,14 @@ def test_replayed_transfer_is_applied_once(system_factory):
     s.ctl.create_subscription(TransferAck, topics.transfer_ack_topic(1), acks.append,
                               CONTROL_QOS)
     pub = s.ctl.create_publisher(JobTransfer, topics.transfer_topic(0), CONTROL_QOS)
-    assert spin_until(s.executor, lambda: pub.get_subscription_count() > 0, 10.0)
+    assert spin_until(s.executor, lambda: pub.get_subscription_count() > 0, 30.0)
     before = len(agent.core.queue)
     jobs = [Job(id=10**9 + k, complexity=1.5, arrival_tick=0) for k in range(4)]
     msg = JobTransfer(transfer_id=42, sender=1, receiver=0, tick=0, jobs=jobs)
     for attempt in range(3):  # the original, a retry and a replay
         msg.attempt = attempt
         pub.publish(msg)
-    assert spin_until(s.executor, lambda: len(acks) >= 3, 10.0)
+    assert spin_until(s.executor, lambda: len(acks) >= 3, 30.0)
     assert len(agent.core.queue) == before + 4
     assert agent.core.queue.ids().count(10**9) == 1
     assert all(a.accepted for a in acks) and agent.core.counters['duplicates'] == 2
@@ -206,14 +256,14 @@ def test_bad_measurements_change_nothing(system_factory):
     # silence the real agent 0 so only the forged messages reach agent 5
     s.executor.remove_node(s.agents[0])
     pub = s.ctl.create_publisher(LoadStamped, topics.load_topic(0), LOAD_QOS)
-    assert spin_until(s.executor, lambda: pub.get_subscription_count() > 0, 10.0)
+    assert spin_until(s.executor, lambda: pub.get_subscription_count() > 0, 30.0)
     for bad in (dict(agent_id=0, queue_length=float('nan'), productivity=2.0),
                 dict(agent_id=0, queue_length=-5.0, productivity=2.0),
                 dict(agent_id=0, queue_length=10.0, productivity=float('inf')),
                 dict(agent_id=3, queue_length=10.0, productivity=2.0)):
         pub.publish(LoadStamped(tick=0, **bad))
     assert spin_until(s.executor,
-                      lambda: agent.core.counters['measurements_refused'] >= 4, 10.0)
+                      lambda: agent.core.counters['measurements_refused'] >= 4, 30.0)
     q0 = agent.core.queue_length
     agent.core.publish_state(0)
     agent.core.on_topology(0, [0], [5])
