@@ -17,8 +17,9 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(110)]
 SCRIPT = REPO / 'scripts' / 'netns_hosts.sh'
 RATE = 20  # messages per second from the publisher
 
-# One rclpy node: 'pub SECONDS' publishes 1, 2, 3, ... on lb/netns_test at RATE Hz,
-# 'sub SECONDS' prints each number it receives; both stop after SECONDS.
+# One rclpy node: 'pub SECONDS' publishes 1, 2, 3, ... on lb/netns_test at RATE Hz and prints
+# each number it sent; 'sub SECONDS' prints each number it receives with the sample's source
+# and receive timestamps (ns, the one clock of this machine); both stop after SECONDS.
 PEER = textwrap.dedent(f'''
     import sys, time
     import rclpy
@@ -39,10 +40,12 @@ PEER = textwrap.dedent(f'''
         def tick():
             sent[0] += 1
             pub.publish(String(data=str(sent[0])))
+            print(sent[0], flush=True)
         node.create_timer(1 / {RATE}, tick)
     else:
-        node.create_subscription(String, 'lb/netns_test',
-                                 lambda msg: print(msg.data, flush=True), 10)
+        def heard(msg, info):
+            print(msg.data, info['source_timestamp'], info['received_timestamp'], flush=True)
+        node.create_subscription(String, 'lb/netns_test', heard, 10)
     deadline = time.monotonic() + seconds
     try:
         while time.monotonic() < deadline:
@@ -85,20 +88,21 @@ def prefix(domain_id: int):
 
 
 class Lines:
-    """The lines a process prints, each with the monotonic time it was read."""
+    """The lines of numbers a process prints (each line a tuple of ints), read as they come."""
 
     def __init__(self, proc: subprocess.Popen) -> None:
-        self.items: list[tuple[float, int]] = []
+        self.items: list[tuple[int, ...]] = []
         self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
         self._thread.start()
 
     def _read(self, proc: subprocess.Popen) -> None:
         for line in proc.stdout:
-            if line.strip().isdigit():
-                self.items.append((time.monotonic(), int(line)))
+            fields = line.split()
+            if fields and all(f.isdigit() for f in fields):
+                self.items.append(tuple(int(f) for f in fields))
 
-    def since(self, t: float) -> list[int]:
-        return [n for at, n in list(self.items) if at >= t]
+    def last(self) -> int:
+        return max((item[0] for item in list(self.items)), default=0)
 
     def wait(self, predicate, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -117,23 +121,25 @@ def test_hosts_hear_each_other_until_cut_and_again_after_heal(prefix, ros_env, d
                  '-c', PEER, role, '80'],
                 env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         sub, pub = procs
-        heard = Lines(sub)
-        assert heard.wait(lambda: len(heard.items) >= 10, 30), \
-            'host 1 heard nothing from host 0 in 30 s'
+        heard, sent = Lines(sub), Lines(pub)
+        assert heard.wait(lambda: len(heard.items) >= 10, 40), \
+            'host 1 heard nothing from host 0 in 40 s'
 
         hosts_cmd(prefix, 'cut', '1')
-        cut = time.monotonic()
-        before = max(heard.since(0))
-        time.sleep(2.5)
-        # what was in flight when the link went down may still land in the first 0.5 s
-        assert heard.since(cut + 0.5) == [], 'messages crossed a cut link'
+        cut_ns = time.time_ns()  # the link is down: nothing published from now on crosses
+        at_cut = sent.last()
+        # watch while the publisher sends two seconds' worth of samples, however slowly
+        assert sent.wait(lambda: sent.last() >= at_cut + 2 * RATE, 30), 'publisher stalled'
         assert 'link down' in hosts_cmd(prefix, 'status').stdout
-
         hosts_cmd(prefix, 'heal', '1')
-        healed = time.monotonic()
-        # new samples, beyond the 10 the reliable writer keeps for a late reader
-        assert heard.wait(lambda: max(heard.since(healed), default=0) > before + 10 + RATE, 30), \
-            f'nothing new after heal: {heard.since(healed)[:20]}'
+        healed_ns = time.time_ns()
+        crossed = [n for n, src, rcv in list(heard.items) if src > cut_ns and rcv < healed_ns]
+        assert crossed == [], f'samples {crossed[:10]} crossed a cut link'
+
+        # a sample published after the heal arrives (not only the history the reliable writer
+        # kept for the reader while cut)
+        assert heard.wait(lambda: any(src > healed_ns for _, src, _ in list(heard.items)), 40), \
+            f'nothing new after heal: {heard.items[-5:]}'
         assert sub.poll() is None and pub.poll() is None, 'a peer process stopped'
     finally:
         for proc in procs:

@@ -222,10 +222,34 @@ class BagRecorder(Node):
         if not self._closed:
             self.writer.flush()
 
+    def _drain(self) -> int:
+        """Record what the subscriptions hold but no callback has taken yet (at close)."""
+        taken = 0
+        for sub in list(self.subscriptions):
+            topic = sub.topic_name
+            if not sub.raw or not self.writer.has_topic(topic):
+                continue
+            try:
+                while True:
+                    with sub.handle:
+                        got = sub.handle.take_message(sub.msg_type, True)
+                    if got is None:
+                        break
+                    self.writer.write(topic, got[0], got[1].get('received_timestamp')
+                                      or time.time_ns())
+                    taken += 1
+            except Exception:  # noqa: BLE001 - the context is gone (Ctrl-C): nothing to take
+                continue
+        return taken
+
     def close(self) -> dict[str, int]:
-        """Close the bag (summary, footer, metadata.yaml) and print where it is; idempotent."""
+        """Close the bag (summary, footer, metadata.yaml) and print where it is; idempotent.
+
+        What reached the subscriptions but not yet a callback (the recorder is stopped with
+        SIGINT while it is behind) is recorded first."""
         if self._closed:
             return self.counts
+        self._drain()
         self._closed = True
         self.writer.close()
         counts = self.counts

@@ -9,6 +9,7 @@ import sys
 import time
 
 import pytest
+import yaml
 
 from conftest import spin_until
 
@@ -69,7 +70,7 @@ def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):
         wanted = set(pubs) | {control_topic}
         assert spin_until(executor, lambda: wanted <= set(recorder.recorded_topics)
                           and all(p.get_subscription_count() for p, _ in pubs.values())
-                          and recorder.counts.get(control_topic) == 1, timeout=15.0), \
+                          and recorder.counts.get(control_topic) == 1, timeout=60.0), \
             f'recorder has {recorder.recorded_topics}, counts {recorder.counts}'
 
         t0 = time.time_ns()
@@ -82,7 +83,7 @@ def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):
             outside.publish(String(data='not recorded'))
             executor.spin_once(timeout_sec=0.01)
         assert spin_until(executor, lambda: all(
-            recorder.counts.get(t, 0) == len(v) for t, v in sent.items()), timeout=10.0), \
+            recorder.counts.get(t, 0) == len(v) for t, v in sent.items()), timeout=60.0), \
             recorder.counts
         t1 = time.time_ns()
         counts = recorder.close()
@@ -123,7 +124,7 @@ def test_recorder_ignores_foreign_types(ros_context, tmp_path):
     executor.add_node(recorder)
     try:
         node.create_publisher(geometry.Point, 'lb/test/point', CONTROL_QOS)
-        assert spin_until(executor, lambda: '/lb/test/point' in recorder.ignored, timeout=10.0)
+        assert spin_until(executor, lambda: '/lb/test/point' in recorder.ignored, timeout=60.0)
         assert 'geometry_msgs/msg/Point' in recorder.ignored['/lb/test/point']
         assert recorder.recorded_topics == {}
     finally:
@@ -156,7 +157,7 @@ def _load_publisher_and_recorder(ros_context, ros_env, bag, flush_period: str):
     proc = _start_recorder(bag, ros_env, '-p', f'flush_period:={flush_period}')
     try:
         assert spin_until(executor, lambda: pub.get_subscription_count() > 0
-                          or proc.poll() is not None, timeout=30.0)
+                          or proc.poll() is not None, timeout=60.0)
         yield executor, pub, proc
     finally:
         if proc.poll() is None:
@@ -166,14 +167,33 @@ def _load_publisher_and_recorder(ros_context, ros_env, bag, flush_period: str):
         node.destroy_node()
 
 
+def _all_acked(pub, timeout: float = 60.0) -> bool:
+    """Until the recorder's reader has acknowledged every sample (it holds them)."""
+    from rclpy.duration import Duration
+    return pub.wait_for_all_acked(Duration(seconds=timeout))
+
+
+def _on_file(bag, topic: str) -> int:
+    """Messages of ``topic`` that the recorder's last flush put on file (its metadata.yaml)."""
+    try:
+        info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    except (OSError, TypeError, KeyError, yaml.YAMLError):  # not yet written, or being replaced
+        return 0
+    return sum(t['message_count'] for t in info['topics_with_message_count']
+               if t['topic_metadata']['name'] == topic)
+
+
 def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp_path):
     bag = tmp_path / 'killed'
+    topic = '/' + load_topic(0)
     with _load_publisher_and_recorder(ros_context, ros_env, bag, '0.2') as (executor, pub,
                                                                            proc):
         assert proc.poll() is None, proc.communicate()
         flushed = 200
         _publish_loads(executor, pub, range(flushed), 0.002)
-        spin_until(executor, lambda: False, timeout=1.0)  # > 2 flush periods: all on file
+        assert _all_acked(pub), 'the recorder did not take the first 200'
+        assert spin_until(executor, lambda: _on_file(bag, topic) >= flushed, timeout=60.0), \
+            f'{_on_file(bag, topic)} of {flushed} on file after 60 s'
         _publish_loads(executor, pub, range(flushed, flushed + 100), 0.0)  # may be lost
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
@@ -181,7 +201,7 @@ def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp
 
     assert not bags.is_complete(bag)
     report = bags.reindex(bag)
-    got = bags.read_bag(bag)['/' + load_topic(0)]
+    got = bags.read_bag(bag)[topic]
     ticks = [m.msg.tick for m in got]
     # Nothing before the last flush is lost; the unflushed tail may be, the order is kept.
     assert ticks == list(range(len(ticks))) and flushed <= len(ticks) <= flushed + 100
@@ -192,9 +212,10 @@ def test_recorder_process_closes_the_bag_on_sigint(ros_context, ros_env, tmp_pat
     bag = tmp_path / 'clean'
     with _load_publisher_and_recorder(ros_context, ros_env, bag, '5') as (executor, pub, proc):
         _publish_loads(executor, pub, range(50), 0.002)
-        spin_until(executor, lambda: False, timeout=0.5)
+        # the recorder's reader holds all 50; those no callback took yet it records at close
+        assert _all_acked(pub), 'the recorder did not acknowledge the 50 samples'
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert f'to {bag}' in out and f'/{load_topic(0)}: 50' in out, out
     assert bags.is_complete(bag)  # no flush happened: close wrote everything

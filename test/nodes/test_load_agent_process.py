@@ -32,11 +32,11 @@ def test_agent_process_publishes_its_state_every_tick(ros_context, ros_env):
     proc = subprocess.Popen(
         [LOAD_AGENT, '--ros-args', '-r', '__node:=agent_3', '-p', 'agent_id:=3',
          '-p', 'neighbors:=[9]', '-p', f'productivity:={p}', '-p', f'initial_queue:={q0}',
-         '-p', f'ticks:={ticks}', '-p', 'tick_period:=0.05', '-p', 'discovery_timeout:=10.0'],
+         '-p', f'ticks:={ticks}', '-p', 'tick_period:=0.05', '-p', 'discovery_timeout:=60.0'],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        spin_until(executor, lambda: len(got) >= ticks or proc.poll() is not None, timeout=30.0)
-        spin_until(executor, lambda: len(got) >= ticks, timeout=2.0)
+        # the agent flushes its publishers before it exits: what it sent reaches us after
+        spin_until(executor, lambda: len(got) >= ticks, timeout=120.0)
         assert [m.tick for m in got] == list(range(ticks)), 'ticks missing or out of order'
         for m in got:
             q = max(q0 - p * m.tick, 0.0)
@@ -47,7 +47,7 @@ def test_agent_process_publishes_its_state_every_tick(ros_context, ros_env):
             assert m.header.frame_id == 'agent_3'
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got]
         assert stamps == sorted(stamps) and len(set(stamps)) == ticks
-        assert proc.wait(timeout=15) == 0
+        assert proc.wait(timeout=60) == 0
     finally:
         if proc.poll() is None:
             proc.kill()

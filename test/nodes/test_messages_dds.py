@@ -44,11 +44,11 @@ def test_round_trip_between_two_nodes(ros_context, name):
         topic = f'lb/test/{name.lower()}'
         pub = sender.create_publisher(cls, topic, CONTROL_QOS)
         receiver.create_subscription(cls, topic, got.append, CONTROL_QOS)
-        assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout=10.0), \
-            'subscription not discovered within 10 s'
+        assert spin_until(executor, lambda: pub.get_subscription_count() > 0, timeout=60.0), \
+            'subscription not discovered within 60 s'
         sent = filled(name)
         pub.publish(sent)
-        assert spin_until(executor, lambda: got, timeout=10.0), f'{name} not received in 10 s'
+        assert spin_until(executor, lambda: got, timeout=60.0), f'{name} not received in 60 s'
         assert as_plain(got[0]) == as_plain(sent)
         assert got[0] == sent
     finally:

@@ -179,7 +179,9 @@ def test_jobs_ledger_balances_exactly_with_arrivals(system_factory, tmp_path):
                      'arrivals': {'kind': 'stream', 'count': 300, 'window': [5, 60],
                                   'complexity': {'kind': 'exponential', 'mean': 2.0}},
                      'protocol.step': {'kind': 'constant', 'alpha': 0.2}})
-    s = system_factory(path, mode='jobs', period=0.02)
+    # 50 ms ticks: at 20 ms, one busy core ran every phase so late that no measurement was
+    # fresh enough to act on, and no job moved
+    s = system_factory(path, mode='jobs', period=0.05)
     initial = sum(len(a.core.queue) for a in s.agents)
     s.run(120)
     # the agents have stopped; the source resends until every batch is acknowledged and
@@ -197,7 +199,7 @@ def test_jobs_ledger_balances_exactly_with_arrivals(system_factory, tmp_path):
 
 def test_closed_link_carries_nothing(system_factory, ros_context):
     # no topology manager: this test opens every link but 1 -> 0 in every tick
-    s = system_factory(SIX, mode='jobs', period=0.03, topology=False, source=False)
+    s = system_factory(SIX, mode='jobs', period=0.05, topology=False, source=False)
     pub = s.ctl.create_publisher(TopologyUpdate, topics.TOPOLOGY_TOPIC, CONTROL_QOS)
     src, dst, _ = s.scenario.links.edge_arrays(6)
     keep = ~((src == 1) & (dst == 0))
