@@ -27,6 +27,9 @@ PAPER_Q0 = [5000.0, 3500.0, 2300.0, 3150.0, 7400.0, 1100.0]
 PAPER_P = [2.0, 0.75, 1.2, 1.7, 3.5, 2.1]
 
 
+DISCOVERY_TIMEOUT_S = 60.0  # agents start once their neighbours are discovered, at the latest
+
+
 def agent_command(agent_id: int, neighbors: list[int], *, productivity: float,
                   initial_queue: float, ticks: int, period: float) -> list[str]:
     """The load_agent command line for one agent, as ``ros2 run`` would pass it."""
@@ -39,6 +42,9 @@ def agent_command(agent_id: int, neighbors: list[int], *, productivity: float,
         '-p', f'initial_queue:={initial_queue!r}',
         '-p', f'ticks:={ticks}',
         '-p', f'tick_period:={period!r}',
+        # on a busy machine discovery can take longer than the agent's default (5 s): an
+        # agent that started before its neighbours heard it would miss their first ticks
+        '-p', f'discovery_timeout:={DISCOVERY_TIMEOUT_S!r}',
         '-p', 'summary:=true',
     ]
 
@@ -83,7 +89,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print('  $ ' + ' '.join(['ros2 run lb_consensus load_agent'] + cmd[1:]))
         procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                       text=True))
-    deadline = args.ticks * args.period + 30.0
+    deadline = args.ticks * args.period + DISCOVERY_TIMEOUT_S + 30.0
     summaries, failed = [], []
     for i, proc in enumerate(procs):
         try:

@@ -16,7 +16,7 @@ def test_every_ring_link_carries_every_tick(ros_env, tmp_path):
     ticks = 12
     proc = subprocess.run([str(VENV_BIN / 'lb-demo-exchange'), '--agents', '3', '--ticks',
                            str(ticks), '--period', '0.05', '--out', str(tmp_path)],
-                          env=ros_env, capture_output=True, text=True, timeout=90)
+                          env=ros_env, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr
     report = json.loads((tmp_path / 'exchange.json').read_text())
     assert not report['failed'] and not report['silent_links']

@@ -160,16 +160,20 @@ def test_agent_permissions_allow_exactly_what_the_agent_uses(keystores, ros_cont
         return {'/lb/agent_0/load', '/lb/agent_0/transfer', '/lb/topology'} <= names and \
             len(graph['srv']) >= 6
     try:
-        assert spin_until(executor, discovered, timeout=20.0), 'agent_0 not discovered'
-        spin_until(executor, lambda: False, timeout=1.0)  # late endpoints
-        assert discovered()
-        pubs = ['rt' + t for t, _ in graph['pub']]
-        subs = ['rt' + t for t, _ in graph['sub']]
-        # a service server reads requests (rq/<name>Request) and writes replies (rr/...Reply)
-        subs += [f'rq{s}Request' for s, _ in graph['srv']]
-        pubs += [f'rr{s}Reply' for s, _ in graph['srv']]
-        pubs.append('ros_discovery_info')  # the rmw's graph topic, both directions
-        subs.append('ros_discovery_info')
+        def endpoints() -> tuple[list[str], list[str]]:
+            pubs = ['rt' + t for t, _ in graph['pub']]
+            subs = ['rt' + t for t, _ in graph['sub']]
+            # a service server reads requests (rq/<name>Request), writes replies (rr/...Reply)
+            subs += [f'rq{s}Request' for s, _ in graph['srv']]
+            pubs += [f'rr{s}Reply' for s, _ in graph['srv']]
+            pubs.append('ros_discovery_info')  # the rmw's graph topic, both directions
+            subs.append('ros_discovery_info')
+            return pubs, subs
+
+        # the graph fills in endpoint by endpoint: until it holds what the permissions cover
+        assert spin_until(executor, lambda: discovered() and len(set().union(*endpoints()))
+                          >= 30, timeout=60.0), f'agent_0 not (fully) discovered: {graph}'
+        pubs, subs = endpoints()
         assert [t for t in pubs if not allowed(t, publish)] == []
         assert [t for t in subs if not allowed(t, subscribe)] == []
         assert len(set(pubs) | set(subs)) >= 30  # what the permissions must cover
@@ -198,14 +202,15 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import String
-seconds = float(sys.argv[1])
+from rclpy.duration import Duration
+seconds, match_s = float(sys.argv[1]), float(sys.argv[2])
 ctx = Context()
 rclpy.init(args=sys.argv, context=ctx)
 node = rclpy.create_node('talker', context=ctx)
 pub = node.create_publisher(String, 'lb/demo/chatter', 10)
 ex = SingleThreadedExecutor(context=ctx)
 ex.add_node(node)
-end = time.monotonic() + 4.0  # wait for a listener (an outsider never matches)
+end = time.monotonic() + match_s  # wait for the listener (an outsider never matches)
 while pub.get_subscription_count() == 0 and time.monotonic() < end:
     ex.spin_once(timeout_sec=0.05)
 matched = pub.get_subscription_count()
@@ -214,6 +219,8 @@ while time.monotonic() < end:
     pub.publish(String(data=f'hello {sent}'))
     sent += 1
     ex.spin_once(timeout_sec=0.05)
+if matched:
+    pub.wait_for_all_acked(Duration(seconds=30))  # the listener holds what it was sent
 print(f'SENT {sent} MATCHED {max(matched, pub.get_subscription_count())}', flush=True)
 node.destroy_node()
 rclpy.shutdown(context=ctx)
@@ -234,10 +241,12 @@ node.create_subscription(String, 'lb/demo/chatter', lambda m: heard.append(m.dat
 ex = SingleThreadedExecutor(context=ctx)
 ex.add_node(node)
 print('READY', flush=True)
-stop = threading.Thread(target=sys.stdin.read, daemon=True)  # until the test closes stdin
-stop.start()
+expect = []  # the test writes how many samples to wait for once the talker is done
+reader = threading.Thread(target=lambda: expect.append(int(sys.stdin.readline() or 0)),
+                          daemon=True)
+reader.start()
 end = time.monotonic() + seconds
-while time.monotonic() < end and stop.is_alive():
+while time.monotonic() < end and not (expect and len(heard) >= expect[0]):
     ex.spin_once(timeout_sec=0.05)
 print(f'HEARD {len(heard)}', flush=True)
 node.destroy_node()
@@ -250,26 +259,31 @@ def ros_args(enclave: str | None) -> list[str]:
 
 
 def talk(talker_env, listener_env, *, talker_enclave=None, listener_enclave=None,
-         seconds: float = 2.0) -> tuple[int, int, int]:
-    """(sent, matched, heard): a talker and a listener in their own processes."""
-    listener = subprocess.Popen([sys.executable, '-c', LISTENER, str(seconds + 6.0),
+         seconds: float = 2.0, match_s: float = 60.0) -> tuple[int, int, int]:
+    """(sent, matched, heard): a talker and a listener in their own processes.
+
+    The talker waits up to ``match_s`` for the listener (an outsider never matches: keep it
+    short there), talks for ``seconds``, and waits for the listener's acknowledgements; the
+    listener then spins until it has taken every sample it was sent."""
+    listener = subprocess.Popen([sys.executable, '-c', LISTENER, str(match_s + seconds + 60),
                                  *ros_args(listener_enclave)], env=listener_env,
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
     try:
         assert listener.stdout.readline().strip() == 'READY', listener.stderr.read()[-800:]
-        talker = subprocess.run([sys.executable, '-c', TALKER, str(seconds),
+        talker = subprocess.run([sys.executable, '-c', TALKER, str(seconds), str(match_s),
                                  *ros_args(talker_enclave)], env=talker_env,
-                                capture_output=True, text=True, timeout=seconds + 30)
+                                capture_output=True, text=True, timeout=match_s + seconds + 60)
         assert talker.returncode == 0, talker.stderr[-800:]
-        time.sleep(0.5)  # the last samples in flight
-        out, err = listener.communicate(input='', timeout=seconds + 30)
+        sent, matched = map(int, re.search(r'SENT (\d+) MATCHED (\d+)',
+                                           talker.stdout).groups())
+        out, err = listener.communicate(input=f'{sent if matched else 0}\n',
+                                        timeout=match_s + seconds + 90)
         assert listener.returncode == 0, err[-800:]
     finally:
         if listener.poll() is None:
             listener.kill()
             listener.communicate()
-    sent, matched = map(int, re.search(r'SENT (\d+) MATCHED (\d+)', talker.stdout).groups())
     heard = int(re.search(r'HEARD (\d+)', out).group(1))
     return sent, matched, heard
 
@@ -280,7 +294,8 @@ def venv_security(ks: Path) -> tuple[bool, str]:
     env = dict(os.environ, ROS_DOMAIN_ID=str(next_domain_id()),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_SECURITY_ENABLE='true',
                ROS_SECURITY_STRATEGY='Enforce', ROS_SECURITY_KEYSTORE=str(ks))
-    proc = subprocess.run([sys.executable, '-c', TALKER, '0', *ros_args('/lb/agent')], env=env,
+    proc = subprocess.run([sys.executable, '-c', TALKER, '0', '0', *ros_args('/lb/agent')],
+                          env=env,
                           capture_output=True, text=True, timeout=60)
     return proc.returncode == 0, proc.stderr
 
@@ -342,7 +357,8 @@ def test_outsider_hears_nothing_from_a_secured_talker(keystores, ros_env, eavesd
     if eavesdropper == 'other_ca':
         listener_env, enclave = secure_env(ros_env, keystores['other']), '/lb/agent'
     sent, matched, heard = talk(secure_env(ros_env, keystores['lb']), listener_env,
-                                talker_enclave='/lb/agent', listener_enclave=enclave)
+                                talker_enclave='/lb/agent', listener_enclave=enclave,
+                                match_s=4.0)
     assert sent > 0 and matched == 0 and heard == 0
 
 
