@@ -37,6 +37,10 @@ from lb_consensus.scenario import load_scenario, Scenario, ScenarioError
 __all__ = ['main', 'Plan', 'plan', 'executable']
 
 DISCOVERY_MARGIN_S = 0.5  # tick 0 this long after everyone is discovered
+# after the last tick, how long agents get to leave before they count as failed: their grace
+# period (3 ticks + 0.5 s), the flush of their publishers (5 s) and the exit watchdog (10 s),
+# with room for a busy machine
+EXIT_MARGIN_S = 30.0
 
 
 class LaunchError(RuntimeError):
@@ -347,7 +351,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f'lb-launch: all {len(procs)} processes discovered in {discovered:.1f} s; '
                   f'tick 0 at +{DISCOVERY_MARGIN_S} s', flush=True)
         start_mono = time.monotonic() + (start_ns - node.get_clock().now().nanoseconds) / 1e9
-        end = start_mono + ticks * args.tick_period + 15.0
+        end = start_mono + ticks * args.tick_period + EXIT_MARGIN_S
         while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
             executor.spin_once(timeout_sec=0.1)
             while kills and time.monotonic() >= start_mono + kills[0][0]:
