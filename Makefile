@@ -109,7 +109,7 @@ bench-analyze: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_analyze.py --out runs/bench/analyze.json
 
 paper: setup
-	OPENBLAS_NUM_THREADS=1 $(PY) -m lb_consensus.paper --out runs/paper
+	OPENBLAS_NUM_THREADS=1 $(PY) -m lb_consensus.cli.paper --out runs/paper
 
 # Rebuild requirements.lock from requirements.in in a scratch venv (needs the registry).
 lock:

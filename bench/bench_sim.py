@@ -31,8 +31,8 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from lb_consensus.scenario import Arrivals, load_scenario  # noqa: E402
-from lb_consensus.sim import reference_fluid, simulate  # noqa: E402
+from lb_consensus.core.scenario import Arrivals, load_scenario  # noqa: E402
+from lb_consensus.core.sim import reference_fluid, simulate  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import emit  # noqa: E402

@@ -63,7 +63,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import children, emit, proc_stat  # noqa: E402
-from lb_consensus.scenario import load_scenario  # noqa: E402
+from lb_consensus.core.scenario import load_scenario  # noqa: E402
 
 CONFIG = REPO / 'config' / 'soak_16.yaml'
 KINDS = ('load_agent', 'topology_manager', 'job_source', 'bag_recorder')

@@ -1,7 +1,10 @@
 """lb_consensus: networked load balancing by approximate consensus over ROS 2.
 
-The pure core (protocol, theory, simulator) imports numpy only; the ROS 2 nodes live in
-``lb_consensus.nodes`` and are the only modules that import rclpy.
+The layers, each a subpackage: ``core`` (scenario, protocol, topology, workload, jobs,
+simulator, theory, the agent's logic and its journal: numpy and scipy, no rclpy),
+``nodes`` (the ROS 2 nodes, their topics, QoS and the launch plan), ``analysis`` (a
+recorded run against the theory, the job ledger, the report) and ``cli`` (the console
+scripts). ``bags`` (rosbag2 files) is shared by the recorder and the analysis.
 """
 
 from __future__ import annotations

@@ -36,13 +36,12 @@ What this module does:
 ``merge(out, inputs)`` joins the bags that several recorders (one per host) wrote of one run:
 the union of their messages, a sample that two recorders both received written once.
 
-``python -m lb_consensus.bags info|reindex PATH`` and ``... merge OUT IN [IN ...]`` (also
+``lb-bag info|reindex PATH`` and ``... merge OUT IN [IN ...]`` (also
 ``lb-bag``) run the same from a shell.
 """
 
 from __future__ import annotations
 
-import argparse
 from binascii import crc32
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -395,7 +394,7 @@ def _open_reader(path: str | Path, repair: bool) -> AnyReader:
             missing = ('no metadata.yaml' if not (path / 'metadata.yaml').is_file()
                        else 'MCAP file without footer')
             raise BagError(f'{path}: bag was not closed ({missing}; recorder killed?): run '
-                           f'python -m lb_consensus.bags reindex {path}')
+                           f'lb-bag reindex {path}')
         reindex(path)
     reader = AnyReader([path])
     try:
@@ -865,50 +864,3 @@ def merge(out: str | Path, inputs: Sequence[str | Path]) -> dict:
     total = sum(written.values())
     return {'path': out, 'inputs': [Path(p) for p in inputs], 'messages_in': messages_in,
             'written': total, 'duplicates': messages_in - total, 'topics': written}
-
-
-# -- command line ---------------------------------------------------------------------------
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m lb_consensus.bags info|reindex PATH``: show a bag, or repair a killed one;
-    ``merge OUT IN [IN ...]``: join the bags of one run recorded on several hosts."""
-    parser = argparse.ArgumentParser(prog='python -m lb_consensus.bags', description=main.__doc__)
-    parser.add_argument('command', choices=['info', 'reindex', 'merge'])
-    parser.add_argument('paths', type=Path, nargs='+', metavar='PATH',
-                        help='the bag; for merge: OUT IN [IN ...]')
-    args = parser.parse_args(argv)
-    if args.command == 'merge' and len(args.paths) < 2:
-        parser.error('merge: give OUT and at least one IN bag')
-    if args.command != 'merge' and len(args.paths) != 1:
-        parser.error(f'{args.command}: give one PATH')
-    args.path = args.paths[0]
-    try:
-        if args.command == 'merge':
-            result = merge(args.path, args.paths[1:])
-            print(f'{result["path"]}: {result["messages_in"]} messages in, '
-                  f'{result["written"]} written, {result["duplicates"]} duplicates dropped')
-            return 0
-        if args.command == 'reindex':
-            report = reindex(args.path)
-            if not report.rewritten:
-                print(f'{report.path}: complete, nothing to do')
-            else:
-                print(f'{report.path}: kept {report.chunks} chunks, {report.messages} messages; '
-                      f'dropped {report.dropped_bytes} bytes'
-                      + (f' ({report.reason})' if report.reason else ''))
-            return 0
-        info = bag_info(args.path)
-        print(f'{info.path}: {info.message_count} messages, '
-              f'{(info.end_time - info.start_time) / 1e9:.3f} s')
-        for name, topic in sorted(info.topics.items()):
-            print(f'  {name}  {topic.msgtype}  {topic.count}')
-        if info.custom_data.get(SCENARIO_KEYS['name']):
-            print(f'  scenario: {info.custom_data[SCENARIO_KEYS["name"]]}')
-        return 0
-    except BagError as err:
-        print(f'lb_consensus.bags: {err}', file=sys.stderr)
-        return 2
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -10,16 +10,16 @@ import pytest
 import yaml
 
 from conftest import REPO
-from lb_consensus import sim
-from lb_consensus.agent_core import (AgentConfig, AgentCore, AgentQueue, JobRecord,
+from lb_consensus.core import sim, workload
+from lb_consensus.core.agent_core import (AgentConfig, AgentCore, AgentQueue, JobRecord,
                                      MeasurementRefused)
-from lb_consensus.jobs import JobQueues
-from lb_consensus.scenario import load_scenario, parse_scenario
+from lb_consensus.core.jobs import JobQueues
+from lb_consensus.core.scenario import load_scenario, parse_scenario
 
 SIX = yaml.safe_load((REPO / 'config' / 'six_node.yaml').read_text())
 
 
-def records(jobs: sim.Jobs, agent: int, offset: int = 0) -> list[JobRecord]:
+def records(jobs: workload.Jobs, agent: int, offset: int = 0) -> list[JobRecord]:
     sel = np.nonzero(jobs.agents == agent)[0]
     return [JobRecord(int(offset + k), float(jobs.complexities[k]), 0, int(jobs.ticks[k]))
             for k in sel]
@@ -32,12 +32,12 @@ class Bus:
         self.s = scenario
         self.rng = np.random.default_rng(seed)
         self.drop, self.dup = drop, dup
-        init = sim.initial_jobs(scenario)
+        init = workload.initial_jobs(scenario)
         self.agents = [AgentCore(AgentConfig.from_scenario(scenario, i, mode=mode),
                                  initial_jobs=records(init, i),
                                  initial_queue=scenario.agents.initial_queue[i])
                        for i in range(scenario.n)]
-        self.arrivals = sim.generate_jobs(scenario)
+        self.arrivals = workload.generate_jobs(scenario)
         self.offset = init.count
         self.src, self.dst, self.prob = scenario.links.edge_arrays(scenario.n)
         self.acks: list = []
@@ -203,7 +203,7 @@ def test_a_pull_is_capped_at_what_the_protocol_can_ask():
     # agent 5 hears agent 0 (link 0 -> 5): its flow alpha p_5 b (y_0 - y_5) is at most
     # alpha q_0 with the paper's weights, whatever the TransferRequest says
     s = load_scenario(REPO / 'config' / 'six_node.yaml')
-    init = sim.initial_jobs(s)
+    init = workload.initial_jobs(s)
     a0 = AgentCore(AgentConfig.from_scenario(s, 0, mode='jobs'), initial_jobs=records(init, 0))
     q0 = a0.publish_state(0)
     a0.on_topology(0, [], [])
@@ -332,7 +332,7 @@ def test_agents_killed_and_restored_from_the_journal_keep_every_job(seed, kills,
 
 
 def test_snapshot_round_trips_through_the_journal(tmp_path):
-    from lb_consensus.journal import Journal
+    from lb_consensus.core.journal import Journal
 
     s = load_scenario(REPO / 'config' / 'six_node.yaml')
     bus = Bus(s, mode='jobs')

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lb_consensus import analysis, bags, sim
-from lb_consensus.agent_core import AgentConfig, AgentCore, JobRecord
+from lb_consensus import analysis, bags
+from lb_consensus.core import sim, workload
+from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord
 from lb_consensus.analysis import AnalysisError
-from lb_consensus.analysis_cli import main as cli
-from lb_consensus.scenario import parse_scenario
+from lb_consensus.cli.analyze import main as cli
+from lb_consensus.core.scenario import parse_scenario
 
 import yaml
 
@@ -115,8 +116,8 @@ def write_jobs_run(path: Path, *, ticks: int = 40, drop_completion: int | None =
     scen = parse_scenario(yaml.safe_load(SCENARIO), source=SCENARIO)
     b = Synth(path)
     b.control(ticks)
-    init = sim.initial_jobs(scen)
-    new = sim.generate_jobs(scen)
+    init = workload.initial_jobs(scen)
+    new = workload.generate_jobs(scen)
     cores = []
     for i in range(scen.n):
         recs = [JobRecord(int(k), float(init.complexities[k]), 0, 0)

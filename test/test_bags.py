@@ -405,7 +405,7 @@ def test_command_line(tmp_path):
     shutil.copy(path / 'run.mcap', tmp_path / 'keep.mcap')
     kill_state(path)
     env = dict(os.environ, PYTHONPATH=str(Path(bags.__file__).resolve().parents[1]))
-    run = [sys.executable, '-m', 'lb_consensus.bags']
+    run = [sys.executable, '-m', 'lb_consensus.cli.bag']
     ok = subprocess.run(run + ['reindex', str(path)], capture_output=True, text=True,
                         timeout=60, env=env)
     assert ok.returncode == 0 and 'kept 1 chunks' in ok.stdout, ok.stderr
@@ -496,7 +496,7 @@ def test_merge_command_line(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(Path(bags.__file__).resolve().parents[1]))
 
     def run(*args):
-        return subprocess.run([sys.executable, '-m', 'lb_consensus.bags', 'merge',
+        return subprocess.run([sys.executable, '-m', 'lb_consensus.cli.bag', 'merge',
                                *map(str, args)], capture_output=True, text=True, timeout=60,
                               env=env)
 

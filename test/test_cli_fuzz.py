@@ -10,7 +10,7 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 import yaml
 
 from conftest import REPO
-from lb_consensus import sim_cli, theory_cli
+from lb_consensus.cli import sim as sim_cli, theory as theory_cli
 
 SIX = yaml.safe_load((REPO / 'config' / 'six_node.yaml').read_text())
 TRIED = {'count': 0}

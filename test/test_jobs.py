@@ -1,4 +1,4 @@
-"""Tests of lb_consensus.jobs: FIFO service, whole-job transfers and exact job accounting."""
+"""Tests of lb_consensus.core.jobs: FIFO service, whole-job transfers and exact job accounting."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
-from lb_consensus.jobs import ConservationError, JobQueues
+from lb_consensus.core.jobs import ConservationError, JobQueues
 
 
 def make(n: int, jobs: list[tuple[int, float]], tick: int = 0) -> JobQueues:

@@ -9,7 +9,7 @@ import io
 import pytest
 
 from conftest import REPO
-from lb_consensus import faults, launch
+from lb_consensus.cli import faults, launch
 
 SIX = str(REPO / 'config' / 'six_node.yaml')
 

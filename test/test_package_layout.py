@@ -16,8 +16,10 @@ from conftest import REPO
 
 NODE_EXECUTABLES = ['load_agent', 'topology_manager', 'job_source', 'bag_recorder',
                     'agent_host']
-# runners that start ROS processes themselves (the launcher is a ROS node too)
-ROS_RUNNERS = {'launch.py'}
+# the console scripts that talk to DDS themselves (the launcher and the fault runner start runs)
+DDS_COMMANDS = {'launch', 'faults'}
+ROS_MODULES = ('rclpy', 'rcl_interfaces', 'lb_consensus_msgs', 'builtin_interfaces', 'std_msgs',
+               'diagnostic_msgs')
 
 
 def test_package_xml_is_format3_ament_python():
@@ -140,13 +142,57 @@ def test_build_msgs_rewrites_foreign_interpreter_paths(tmp_path):
     assert untouched.read_text() == 'set(X 1)\n'
 
 
-def test_pure_modules_do_not_import_rclpy():
-    # Only lb_consensus.nodes may import rclpy: the core must run (and be tested) without ROS.
-    offenders = []
+def _imports() -> dict[tuple[str, ...], set[str]]:
+    """Per module of lb_consensus (its path parts), every module it imports, anywhere in it."""
+    import ast
+
+    out = {}
     for path in (REPO / 'lb_consensus').rglob('*.py'):
-        rel = path.relative_to(REPO / 'lb_consensus')
-        if 'nodes' in rel.parts or rel.name in ROS_RUNNERS:
-            continue
-        if re.search(r'^\s*(import rclpy|from rclpy)', path.read_text(), re.M):
-            offenders.append(str(path.relative_to(REPO)))
-    assert not offenders, offenders
+        parts = path.relative_to(REPO / 'lb_consensus').with_suffix('').parts
+        names: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+                if node.module == 'lb_consensus':  # from lb_consensus import bags
+                    names.update(f'lb_consensus.{a.name}' for a in node.names)
+        out[parts] = names
+    return out
+
+
+def _ros(name: str) -> bool:
+    return name.split('.')[0] in ROS_MODULES
+
+
+def test_the_layers_import_only_downwards():
+    """core/ <- nodes/, analysis/ <- cli/: the rules, with no exception list."""
+    imports = _imports()
+    assert {parts[0] for parts in imports if len(parts) > 1} == {'core', 'nodes', 'analysis',
+                                                                   'cli'}
+    broken = []
+    for parts, names in imports.items():
+        where = '/'.join(parts)
+        ours = {n for n in names if n.startswith('lb_consensus.')}
+        if parts[0] == 'core':  # the pure core: numpy and scipy, nothing of ours outside it
+            broken += [f'{where} imports {n}' for n in ours if not n.startswith(
+                'lb_consensus.core')]
+            broken += [f'{where} imports {n}' for n in names if _ros(n)]
+        if parts[0] in ('analysis', 'bags'):  # a recorded run: the core and the bag files
+            broken += [f'{where} imports {n}' for n in ours if n.split('.')[1] not in (
+                'core', 'analysis', 'bags')]
+            broken += [f'{where} imports {n}' for n in names if _ros(n)]
+        if parts[0] == 'cli' and parts[-1] not in DDS_COMMANDS:
+            broken += [f'{where} imports {n} (only nodes/ and the DDS commands may)'
+                       for n in names if _ros(n)]
+        if parts[0] != 'cli':  # nothing imports a console script
+            broken += [f'{where} imports {n}' for n in ours if n.startswith('lb_consensus.cli')]
+    assert not broken, broken
+
+
+def test_every_subpackage_says_what_it_exports():
+    for sub in ('core', 'nodes', 'analysis', 'cli'):
+        init = REPO / 'lb_consensus' / sub / '__init__.py'
+        assert init.is_file() and init.read_text().startswith('"""'), init
+    analysis = (REPO / 'lb_consensus' / 'analysis' / '__init__.py').read_text()
+    assert '__all__' in analysis

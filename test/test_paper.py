@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from lb_consensus import paper
+from lb_consensus.cli import paper
 
 
 @pytest.fixture(scope='module')

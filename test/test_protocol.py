@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from lb_consensus import protocol
-from lb_consensus.scenario import load_scenario, ScenarioError
-from lb_consensus.sim import reference_fluid, simulate
+from lb_consensus.core import protocol
+from lb_consensus.core.scenario import load_scenario, ScenarioError
+from lb_consensus.core.sim import reference_fluid, simulate
 
 SIX = load_scenario(REPO / 'config' / 'six_node.yaml')
 

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from conftest import REPO
-from lb_consensus.scenario import load_scenario, parse_scenario, ScenarioError
+from lb_consensus.core.scenario import load_scenario, parse_scenario, ScenarioError
 
 CONFIGS = sorted((REPO / 'config').glob('*.yaml'))
 SIX = yaml.safe_load((REPO / 'config' / 'six_node.yaml').read_text())

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from lb_consensus import sim_cli
-from lb_consensus.scenario import load_scenario, parse_scenario, ScenarioError
-from lb_consensus.sim import _categorical, generate_jobs, simulate
+from lb_consensus.cli import sim as sim_cli
+from lb_consensus.core.scenario import load_scenario, parse_scenario, ScenarioError
+from lb_consensus.core.sim import _categorical, generate_jobs, simulate
 
 SIX = load_scenario(REPO / 'config' / 'six_node.yaml')
 
@@ -26,7 +26,7 @@ def _noise_free(s):
 # -- paper (fluid) mode --------------------------------------------------------------------
 
 def test_six_node_reaches_eps_consensus_within_the_theory_bound():
-    theory = pytest.importorskip('lb_consensus.theory')
+    theory = pytest.importorskip('lb_consensus.core.theory')
     eps = 5.0  # ||x - mean(x) 1||^2 in ticks^2; the noise floor here is about 4
     rep = theory.analyse(SIX)['variants']['protocol']
     x0 = theory.initial_loads(SIX)
@@ -48,7 +48,7 @@ def test_six_node_reaches_eps_consensus_within_the_theory_bound():
 
 
 def test_six_node_matches_the_averaged_model_in_mean():
-    theory = pytest.importorskip('lb_consensus.theory')
+    theory = pytest.importorskip('lb_consensus.core.theory')
     res = simulate(SIX, replicas=64, ticks=120)
     ref = theory.averaged_trajectory(SIX, 120)
     mean = res.loads.astype(float).mean(axis=1)

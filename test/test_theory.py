@@ -1,4 +1,4 @@
-"""Tests for the averaged-model theory (lb_consensus.theory) and the lb-theory CLI; no ROS."""
+"""Tests for the averaged-model theory (lb_consensus.core.theory) and the lb-theory CLI; no ROS."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
-from lb_consensus import protocol, theory
-from lb_consensus.scenario import ScenarioError, load_scenario, parse_scenario
-from lb_consensus.theory_cli import main
+from lb_consensus.core import protocol, theory
+from lb_consensus.core.scenario import ScenarioError, load_scenario, parse_scenario
+from lb_consensus.cli.theory import main
 
 REPO = Path(__file__).resolve().parent.parent
 SIX = REPO / 'config' / 'six_node.yaml'
@@ -195,7 +195,7 @@ def test_fluid_generator_does_not_conserve_work(six):
 
 
 def _expected_step(sc, z):
-    """E[u] (paper mode) or E[net flow] / p (jobs mode), from lb_consensus.protocol."""
+    """E[u] (paper mode) or E[net flow] / p (jobs mode), from lb_consensus.core.protocol."""
     n = sc.n
     p = np.array(sc.agents.productivity)
     src, dst, prob = sc.links.edge_arrays(n)
@@ -393,7 +393,7 @@ def test_cli_bad_yaml_and_bad_arguments(capsys, tmp_path):
 
 
 def test_cli_process_exit_status(tmp_path):
-    run = subprocess.run([sys.executable, '-m', 'lb_consensus.theory_cli',
+    run = subprocess.run([sys.executable, '-m', 'lb_consensus.cli.theory',
                           str(tmp_path / 'missing.yaml')], capture_output=True, text=True,
                          timeout=60)
     assert run.returncode == 2

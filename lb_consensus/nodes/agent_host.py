@@ -26,7 +26,7 @@ from lb_consensus_msgs.msg import RunControl, TopologyUpdate
 import numpy as np
 from rclpy.node import Node
 
-from lb_consensus import topics
+from lb_consensus.nodes import topics
 from lb_consensus.nodes.common import ParameterError, shut_down
 from lb_consensus.nodes.load_agent import LoadAgent
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS

@@ -105,7 +105,7 @@ class BagRecorder(Node):
         self._last_message_ns = time.monotonic_ns()
         if stop_after_run:
             from lb_consensus_msgs.msg import RunControl
-            from lb_consensus import topics
+            from lb_consensus.nodes import topics
             self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
                                      RUN_CONTROL_QOS)
 

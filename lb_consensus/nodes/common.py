@@ -55,7 +55,7 @@ def declare(node: Node, name: str, default, text: str, kind: type, *,
 
 def declare_scenario(node: Node, *, required: bool = True):
     """The ``scenario`` parameter (a YAML path), loaded and validated; None if empty."""
-    from lb_consensus.scenario import load_scenario, ScenarioError
+    from lb_consensus.core.scenario import load_scenario, ScenarioError
 
     path = declare(node, 'scenario', '', 'scenario YAML file', str)
     if not path:

@@ -2,7 +2,7 @@
 
 Parameters: scenario (YAML path, required), retry_ticks (int), summary (bool), journal_dir
 (str). It waits for the launcher's RunControl; a quarter tick before tick t it sends the jobs
-arriving in tick t (``sim.generate_jobs``: the same ids, agents and complexities as the
+arriving in tick t (``workload.generate_jobs``: the same ids, agents and complexities as the
 simulator) as one JobArrivals batch per target agent, and keeps each batch until the agent's
 ArrivalAck comes back, sending it again after ``retry_ticks``, then after twice, four and
 eight times as long (an agent that is dead or cut off is not flooded). Agents apply a batch id
@@ -26,8 +26,9 @@ from lb_consensus_msgs.msg import ArrivalAck, Job, JobArrivals, RunControl
 import numpy as np
 from rclpy.node import Node
 
-from lb_consensus import sim, topics
-from lb_consensus.journal import Journal, JournalError
+from lb_consensus.core import workload
+from lb_consensus.nodes import topics
+from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, \
     ParameterError, RunClock, run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
@@ -47,8 +48,8 @@ class JobSource(Node):
                                    int, minimum=1)
         self.print_summary = declare(self, 'summary', False, 'print a JSON summary', bool)
         self.scenario = declare_scenario(self)
-        self.jobs = sim.generate_jobs(self.scenario)
-        self.id_offset = sim.initial_jobs(self.scenario).count
+        self.jobs = workload.generate_jobs(self.scenario)
+        self.id_offset = workload.initial_jobs(self.scenario).count
         self.clock: RunClock | None = None
         self.ticks = 0
         self.tick = -1

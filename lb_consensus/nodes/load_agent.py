@@ -34,14 +34,14 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rcl_interfaces.msg import ParameterDescriptor
 
-from lb_consensus import sim
-from lb_consensus.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
-from lb_consensus.journal import Journal, JournalError
+from lb_consensus.core import workload
+from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
+from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
     run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
-from lb_consensus.scenario import load_scenario, parse_scenario, Scenario, ScenarioError
-from lb_consensus import topics
+from lb_consensus.core.scenario import load_scenario, parse_scenario, Scenario, ScenarioError
+from lb_consensus.nodes import topics
 
 __all__ = ['LoadAgent', 'ParameterError', 'main', 'jobs_from_msg', 'jobs_to_msg']
 
@@ -59,7 +59,7 @@ def jobs_from_msg(jobs: list[Job]) -> list[JobRecord]:
 
 def initial_records(scenario: Scenario, agent_id: int) -> list[JobRecord]:
     """This agent's initial jobs, with the ids the simulator gives them."""
-    init = sim.initial_jobs(scenario)
+    init = workload.initial_jobs(scenario)
     sel = np.nonzero(init.agents == agent_id)[0]
     return [JobRecord(int(k), float(init.complexities[k]), 0, 0) for k in sel]
 

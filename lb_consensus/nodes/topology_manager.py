@@ -18,8 +18,8 @@ from rclpy.node import Node
 from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, RunClock, \
     run_node
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
-from lb_consensus.topology import draw_links
-from lb_consensus import topics
+from lb_consensus.core.topology import draw_links
+from lb_consensus.nodes import topics
 
 __all__ = ['TopologyManager', 'main', 'TOPOLOGY_STREAM']
 

@@ -25,7 +25,7 @@ def test_launch_then_analyze(ros_env, tmp_path):
                           env=ros_env, capture_output=True, text=True, timeout=150)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     out = tmp_path / 'analysis'
-    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.analysis_cli', str(bag),
+    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.cli.analyze', str(bag),
                           '--out', str(out), '--json'], capture_output=True, text=True,
                          timeout=120)
     assert ana.returncode == 0, ana.stderr[-2000:]
@@ -95,7 +95,7 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
             launch.communicate()
     assert launch.returncode == 0, out[-3000:]
     assert 'agent_2 exited with code -9; restarting it from its journal' in out
-    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.analysis_cli', str(bag),
+    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.cli.analyze', str(bag),
                           '--out', str(tmp_path / 'analysis'), '--json'],
                          capture_output=True, text=True, timeout=120)
     assert ana.returncode == 0, ana.stderr[-2000:]
@@ -118,7 +118,7 @@ def test_lost_and_duplicated_transfers_and_acks_still_exactly_once(ros_env, tmp_
     assert sum(s['faults']['dropped'] for s in agents) > 20
     assert sum(s['faults']['duplicated'] for s in agents) > 20
     assert sum(s['counters']['duplicates'] for s in agents) > 0  # the dedupe did work
-    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.analysis_cli', str(bag),
+    ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.cli.analyze', str(bag),
                           '--out', str(tmp_path / 'analysis'), '--json'],
                          capture_output=True, text=True, timeout=120)
     assert ana.returncode == 0, ana.stderr[-2000:]

@@ -26,7 +26,7 @@ from lb_consensus import bags  # noqa: E402
 from msg_samples import as_plain, filled  # noqa: E402
 from lb_consensus.nodes.bag_recorder import BagRecorder  # noqa: E402
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS  # noqa: E402
-from lb_consensus.topics import CONTROL_TOPIC, delay_topic, load_topic, transfer_topic  # noqa
+from lb_consensus.nodes.topics import CONTROL_TOPIC, delay_topic, load_topic, transfer_topic  # noqa
 
 pytestmark = pytest.mark.ros
 

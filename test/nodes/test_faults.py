@@ -13,7 +13,7 @@ import os
 import pytest
 
 from conftest import REPO
-from lb_consensus import faults
+from lb_consensus.cli import faults
 
 pytestmark = pytest.mark.ros
 

@@ -19,7 +19,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
 from lb_consensus.nodes.qos import LOAD_QOS  # noqa: E402
-from lb_consensus.topics import load_topic  # noqa: E402
+from lb_consensus.nodes.topics import load_topic  # noqa: E402
 
 pytestmark = pytest.mark.ros
 READER = Path(__file__).resolve().parents[1] / 'interop' / 'cyclone_reader.py'

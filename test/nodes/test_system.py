@@ -18,13 +18,14 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from lb_consensus import theory, topics  # noqa: E402
+from lb_consensus.core import theory  # noqa: E402
+from lb_consensus.nodes import topics  # noqa: E402
 from lb_consensus.nodes.common import ns_to_stamp  # noqa: E402
 from lb_consensus.nodes.job_source import JobSource  # noqa: E402
 from lb_consensus.nodes.load_agent import LoadAgent  # noqa: E402
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS  # noqa: E402
 from lb_consensus.nodes.topology_manager import TopologyManager  # noqa: E402
-from lb_consensus.scenario import load_scenario, parse_scenario  # noqa: E402
+from lb_consensus.core.scenario import load_scenario, parse_scenario  # noqa: E402
 
 pytestmark = pytest.mark.ros
 SIX = REPO / 'config' / 'six_node.yaml'

@@ -32,107 +32,16 @@ import subprocess
 import sys
 import time
 
-from lb_consensus.scenario import load_scenario, Scenario, ScenarioError
+from lb_consensus.core.scenario import load_scenario, Scenario, ScenarioError
+from lb_consensus.nodes.launch_plan import LaunchError, parse_agents, Plan, plan, shown
 
-__all__ = ['main', 'Plan', 'plan', 'executable']
+__all__ = ['main']
 
 DISCOVERY_MARGIN_S = 0.5  # tick 0 this long after everyone is discovered
 # after the last tick, how long agents get to leave before they count as failed: their grace
 # period (3 ticks + 0.5 s), the flush of their publishers (5 s) and the exit watchdog (10 s),
 # with room for a busy machine
 EXIT_MARGIN_S = 30.0
-
-
-class LaunchError(RuntimeError):
-    """The run could not be started (one line for the user)."""
-
-
-def executable(name: str) -> str:
-    """The venv's console script ``name`` (next to this interpreter), else one on PATH."""
-    here = Path(sys.executable).parent / name
-    if here.exists():
-        return str(here)
-    found = shutil.which(name)
-    if found is None:
-        raise LaunchError(f'executable {name!r} not found next to {sys.executable}; '
-                          'run `make setup`')
-    return found
-
-
-class Plan:
-    """The processes of a run: name -> command line."""
-
-    def __init__(self) -> None:
-        self.commands: dict[str, list[str]] = {}
-
-    def add(self, name: str, cmd: list[str]) -> None:
-        self.commands[name] = cmd
-
-
-def parse_agents(text: str, n: int) -> list[int]:
-    """'3-5' or '0,2,4-5' -> the agent ids, each in 0..n-1 (LaunchError otherwise)."""
-    ids: list[int] = []
-    for part in text.split(','):
-        lo, sep, hi = part.strip().partition('-')
-        if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise LaunchError(f'--agents: {text!r} is not a list of agent ids like 0-2,5')
-        ids.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
-    if not ids or len(set(ids)) != len(ids) or max(ids) >= n:
-        raise LaunchError(f'--agents: {text!r} must name distinct agents of 0..{n - 1}')
-    return sorted(ids)
-
-
-def _ranges(ids: list[int]) -> list[tuple[int, int]]:
-    out: list[tuple[int, int]] = []
-    for i in ids:
-        if out and out[-1][1] == i - 1:
-            out[-1] = (out[-1][0], i)
-        else:
-            out.append((i, i))
-    return out
-
-
-def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None,
-         bag: Path | None, tick_period: float, redistribution: bool = True,
-         journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0),
-         agents: list[int] | None = None, job_source: bool = True) -> Plan:
-    """The command lines for every process of the run (of this host: ``agents``)."""
-    common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
-    agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
-    if journal is not None:
-        agent += ['-p', f'journal_dir:={journal}']
-    if faults[0]:
-        agent += ['-p', f'fault_drop:={faults[0]!r}']
-    if faults[1]:
-        agent += ['-p', f'fault_duplicate:={faults[1]!r}']
-    if mode:
-        agent += ['-p', f'mode:={mode}']
-    if not redistribution:
-        agent += ['-p', 'redistribution:=false']
-    p = Plan()
-    ids = list(range(scenario.n)) if agents is None else agents
-    if per_process <= 1:
-        for i in ids:
-            p.add(f'agent_{i}', [executable('load_agent'), '--ros-args', '-r',
-                                 f'__node:=load_agent_{i}', '-p', f'agent_id:={i}', *agent])
-    else:
-        for first, last in _ranges(ids):
-            for lo in range(first, last + 1, per_process):
-                hi = min(lo + per_process - 1, last)
-                p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
-                                            '--executor', 'events', '--ros-args', *agent])
-    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *common])
-    if job_source:
-        source = common + (['-p', f'journal_dir:={journal}'] if journal is not None else [])
-        p.add('job_source', [executable('job_source'), '--ros-args', *source])
-    if bag is not None:
-        p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', '-p', f'bag:={bag}'])
-    return p
-
-
-def _shown(cmd: list[str]) -> str:
-    exe = Path(cmd[0]).name
-    return ' '.join(['ros2 run lb_consensus', exe] + cmd[1:])
 
 
 def _stop(procs: dict[str, subprocess.Popen], names: list[str], timeout: float) -> None:
@@ -173,7 +82,7 @@ def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
                         managers: int = 1) -> None:
     """Until every agent's load topic has its readers (on every host), every node here reads
     lb/control, and each host's topology manager publishes."""
-    from lb_consensus import topics
+    from lb_consensus.nodes import topics
 
     src, dst, _ = scenario.links.edge_arrays(scenario.n)
     readers = {i: 0 for i in range(scenario.n)}
@@ -293,7 +202,7 @@ def _run(args: argparse.Namespace) -> int:
           f'{args.tick_period:g} s, mode {args.mode or scenario.protocol.mode}, '
           f'ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; logs in {logs}')
     for cmd in p.commands.values():
-        print('  $ ' + _shown(cmd))
+        print('  $ ' + shown(cmd))
     procs: dict[str, subprocess.Popen] = {}
     outs = {}
     import rclpy
@@ -301,7 +210,7 @@ def _run(args: argparse.Namespace) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from lb_consensus import topics
+    from lb_consensus.nodes import topics
     from lb_consensus_msgs.msg import RunControl
     from lb_consensus.nodes.common import ns_to_stamp
     from lb_consensus.nodes.qos import RUN_CONTROL_QOS
@@ -403,7 +312,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs) -> tuple[int, int]:
     """A secondary host: the primary's RunControl (its start time in ns, its ticks)."""
-    from lb_consensus import topics
+    from lb_consensus.nodes import topics
     from lb_consensus.nodes.common import stamp_to_ns
 
     got = []

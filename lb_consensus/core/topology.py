@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lb_consensus.scenario import Scenario
+from lb_consensus.core.scenario import Scenario
 
 __all__ = ['draw_links']
 

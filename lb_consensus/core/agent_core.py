@@ -32,8 +32,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lb_consensus import protocol
-from lb_consensus.scenario import Scenario, ScenarioError
+from lb_consensus.core import protocol
+from lb_consensus.core.scenario import Scenario, ScenarioError
 
 __all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'OutTransfer',
            'TickActions', 'MeasurementRefused']

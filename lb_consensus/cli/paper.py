@@ -26,37 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from lb_consensus.scenario import load_scenario, Scenario, ScenarioError, StepSize
-from lb_consensus import sim, theory
+from lb_consensus.core.scenario import load_scenario, Scenario, ScenarioError, StepSize
+from lb_consensus.core import measures, sim, theory
 
-__all__ = ['main', 'measured_time_to_consensus']
+__all__ = ['main']
 
-CONFIG = Path(__file__).resolve().parent.parent / 'config'
+CONFIG = Path(__file__).resolve().parents[2] / 'config'
 EPS = (0.1, 1.0)
-
-
-def measured_time_to_consensus(loads: np.ndarray, eps: float) -> int | None:
-    """First tick from which the run stays in mean-square eps-consensus; None: never.
-
-    ``loads`` has shape (T+1, n) for one run or (T+1, R, n) for R replicas: the paper's
-    mean-square eps-consensus asks E||x_i - x*||^2 <= eps for all i (the mean is over
-    replicas). With service the common value drifts (-1 per tick), so x* is the network
-    mean at t.
-    """
-    loads = loads if loads.ndim == 3 else loads[:, None, :]
-    dev2 = ((loads - loads.mean(axis=2, keepdims=True)) ** 2).mean(axis=1).max(axis=1)
-    bad = np.nonzero(dev2 > eps)[0]
-    if bad.size == 0:
-        return 0
-    first = int(bad[-1]) + 1
-    return first if first < len(loads) else None
-
-
-def mean_square_floor(loads: np.ndarray, tail: int = 50) -> float:
-    """max_i E(x_i - mean x)^2 over the last ``tail`` ticks: the level noise and delay leave."""
-    loads = loads if loads.ndim == 3 else loads[:, None, :]
-    dev2 = ((loads - loads.mean(axis=2, keepdims=True)) ** 2).mean(axis=1).max(axis=1)
-    return float(dev2[-tail:].mean())
 
 
 def _plt():
@@ -96,16 +72,16 @@ def six_special(out: Path, quick: bool) -> dict[str, Any]:
             'paper_T_tau': {0.1: 12.8883, 1.0: 11.4003}[eps],
             'printed_T_tau': printed['T_tau'], 'printed_T_ticks': printed['T_ticks'],
             'protocol_T_tau': proto['T_tau'], 'protocol_T_ticks': proto['T_ticks'],
-            'measured_ticks': measured_time_to_consensus(run.loads.astype(float), eps),
-            'averaged_model_ticks': measured_time_to_consensus(avg, eps),
+            'measured_ticks': measures.measured_time_to_consensus(run.loads.astype(float), eps),
+            'averaged_model_ticks': measures.measured_time_to_consensus(avg, eps),
         }
     numbers['abs_re_lambda2'] = {
         'paper': 0.7737,
         'printed': report['variants']['printed']['abs_re_lambda2'],
         'protocol': report['variants']['protocol']['abs_re_lambda2']}
     numbers['mean_square_floor'] = {
-        'stochastic': mean_square_floor(run.loads.astype(float)),
-        'averaged_model': mean_square_floor(avg)}
+        'stochastic': measures.mean_square_floor(run.loads.astype(float)),
+        'averaged_model': measures.mean_square_floor(avg)}
     numbers['step_condition'] = report['variants']['protocol']['step_condition']
     numbers['distance_to_averaged'] = {
         'E_max_t_sq': float(dist2.max(axis=0).mean()),
@@ -305,7 +281,7 @@ def _fmt(value, spec: str) -> str:
 def write_report(out: Path, numbers: dict[str, Any]) -> Path:
     """report.md: the headline numbers beside the paper's, and the figures."""
     lines = ['# lb_consensus: the paper\'s results', '',
-             'Produced by `make paper` (`python -m lb_consensus.paper`). Numbers in '
+             'Produced by `make paper` (`python -m lb_consensus.cli.paper`). Numbers in '
              '`numbers.json`.', '']
     six = numbers.get('six_special')
     if six:

@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from lb_consensus.analysis import AnalysisError
     try:
-        from lb_consensus import report
+        from lb_consensus.analysis import report
         if args.bag is not None and args.compare is None:
             result = _analyse(args.bag, eps)
             out = args.out or default_out(args.bag)

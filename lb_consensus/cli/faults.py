@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from lb_consensus.launch import executable, LaunchError
-from lb_consensus.scenario import load_scenario, ScenarioError
+from lb_consensus.nodes.launch_plan import executable, LaunchError
+from lb_consensus.core.scenario import load_scenario, ScenarioError
 
 __all__ = ['CASES', 'main', 'run_case', 'recovery_ticks', 'rms_deviation']
 
@@ -51,7 +51,7 @@ CASES = ('baseline', 'kill_restart', 'kill_no_restart', 'host_kill_restart', 'so
 HOLD = 10            # ticks in eps-consensus that count as being back
 VICTIM = 3           # the agent killed
 HOST_A, HOST_B = [0, 1, 2], [3, 4, 5]
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 NETNS = REPO / 'scripts' / 'netns_hosts.sh'
 
 
@@ -236,7 +236,7 @@ def _restored_tick(log: Path, start_ns: int, period: float) -> int | None:
 
 def _journal_jobs(path: Path) -> dict[str, int]:
     """Jobs held in an agent's journal: its queue and its unacknowledged transfers."""
-    from lb_consensus.journal import Journal
+    from lb_consensus.core.journal import Journal
 
     last = Journal(path.parent, int(path.stem.split('_')[1])).load() if path.exists() else None
     if last is None:
@@ -250,7 +250,8 @@ def _journal_jobs(path: Path) -> dict[str, int]:
 
 def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
            fault_ticks: int) -> dict[str, Any]:
-    from lb_consensus import analysis, sim
+    from lb_consensus import analysis
+    from lb_consensus.core import workload
 
     run = analysis.load_run(bag)
     led = analysis.ledger(run)
@@ -325,7 +326,7 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
             for side, ids in (('host_0', HOST_A), ('host_1', HOST_B))}
         res['partition']['timing'] = cuts
     if case == 'source_restart' or run.scenario.arrivals.kind != 'none':
-        res['source'] = _source_check(run, sim)
+        res['source'] = _source_check(run, workload)
     res['unverified'] = led['unverified']
     res['passed'] = bool(res['lost'] == 0 and res['duplicated'] == 0 and led['balanced']
                          and res.get('journal_matches_bag', True)
@@ -339,10 +340,10 @@ def _median(v: np.ndarray, lo: int, hi: int) -> float | None:
     return float(np.median(seg)) if len(seg) else None
 
 
-def _source_check(run, sim) -> dict[str, Any]:
+def _source_check(run, workload) -> dict[str, Any]:
     """Every scenario job due before the last acknowledged batch's tick was emitted once."""
-    jobs = sim.generate_jobs(run.scenario)
-    offset = sim.initial_jobs(run.scenario).count
+    jobs = workload.generate_jobs(run.scenario)
+    offset = workload.initial_jobs(run.scenario).count
     A = run.arrivals
     ids = A['job_id'] if len(A['batch_id']) else np.zeros(0, np.int64)
     acked = np.isin(A['batch_id'], run.arrival_acks['batch_id']) if len(A['batch_id']) \

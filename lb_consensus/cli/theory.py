@@ -17,8 +17,8 @@ import math
 import sys
 from typing import Any, Callable, Sequence
 
-from lb_consensus.scenario import ScenarioError, load_scenario
-from lb_consensus.theory import PAPER_SIX_NODE, VARIANTS, analyse
+from lb_consensus.core.scenario import ScenarioError, load_scenario
+from lb_consensus.core.theory import PAPER_SIX_NODE, VARIANTS, analyse
 
 __all__ = ['main', 'format_table']
 

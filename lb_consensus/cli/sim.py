@@ -21,7 +21,7 @@ import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 import sys  # noqa: E402
 
-from lb_consensus.scenario import MODES, ScenarioError, load_scenario  # noqa: E402
+from lb_consensus.core.scenario import MODES, ScenarioError, load_scenario  # noqa: E402
 
 __all__ = ['main']
 
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.config)
         if args.seed is not None:
             scenario = scenario.with_changes(seed=args.seed)
-        from lb_consensus.sim import simulate
+        from lb_consensus.core.sim import simulate
 
         ticks = args.ticks or scenario.ticks
         progress = args.progress

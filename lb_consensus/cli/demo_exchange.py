@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 
-from lb_consensus.launch import executable, LaunchError
+from lb_consensus.nodes.launch_plan import executable, LaunchError
 
 __all__ = ['main', 'agent_command']
 

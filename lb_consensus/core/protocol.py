@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lb_consensus.scenario import ScenarioError, WEIGHT_RULES
+from lb_consensus.core.scenario import ScenarioError, WEIGHT_RULES
 
 __all__ = [
     'edge_weights', 'local_voting', 'local_voting_all', 'link_flows', 'net_flows',

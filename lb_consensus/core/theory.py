@@ -6,7 +6,7 @@ Pure numpy/scipy. Everything is computed for two *variants* of the averaged gene
   entries P(j -> i) b^{ij} with the paper's weights b^{ij} = p_j / p_i, diagonal
   -sum_j P(j -> i). This is the queue-space unit-weight protocol written in loads
   (x = q / p, dq/dtau = -L(P) q), so it ignores ``protocol.weights`` and ``protocol.mode``;
-- ``protocol``: what the code runs for the scenario (``lb_consensus.protocol``). Mode
+- ``protocol``: what the code runs for the scenario (``lb_consensus.core.protocol``). Mode
   ``paper`` (the fluid equations Nat_12): the Laplacian of A_max, diagonal -sum_j a^{ij};
   mode ``jobs``: each link j -> i moves the work alpha p_i b (x_j(t - k) - x_i) from j to i,
   which conserves sum_i p_i x_i.
@@ -19,7 +19,7 @@ continuous-time matrix is K = (M - I) / alpha = [[G_0, G_1, ..], [I/alpha, -I/al
 (for dmax = 0 simply K = G_0 = -L). ``collapsed`` is the n x n matrix sum_k G_k (the
 delay-free averaged ODE e2).
 
-Conventions as in ``lb_consensus.scenario``: agents 0..n-1, a link (source j, target i)
+Conventions as in ``lb_consensus.core.scenario``: agents 0..n-1, a link (source j, target i)
 is the paper's (j, i), entry a^{i, j}; loads x = q / p in ticks; tau_t = alpha_0 + .. +
 alpha_{t-1}. The productivities are the stabilised ``agents.productivity`` (a productivity
 profile is not modelled).
@@ -34,8 +34,8 @@ import numpy as np
 from scipy import integrate, sparse, special
 from scipy.sparse import csgraph
 
-from lb_consensus.protocol import edge_weights
-from lb_consensus.scenario import Scenario, ScenarioError, StepSize
+from lb_consensus.core.protocol import edge_weights
+from lb_consensus.core.scenario import Scenario, ScenarioError, StepSize
 
 __all__ = [
     'VARIANTS', 'KINDS', 'PAPER_SIX_NODE', 'link_probabilities', 'delay_probabilities',

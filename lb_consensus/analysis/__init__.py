@@ -1,0 +1,36 @@
+"""Analysis of a recorded lb_consensus run (a rosbag2 bag): metrics, ledgers, estimates, theory.
+
+Pure: numpy, scipy and the package's own pure modules (no rclpy), so a bag is analysed on
+any machine. The steps, each a function of the previous one's result:
+
+1. :func:`load_run` reads the bag once (``bags.iter_messages``) into numpy arrays: per agent
+   and tick the LoadStamped fields (NaN where a tick is missing), the topology per tick, the
+   arrivals and their acks, the transfers and their acks, the completions and the delays
+   the agents used. Every message is reduced to a few numbers appended to ``array.array``
+   buffers (no per-message Python object is kept), so 10^6 messages fit in well under 1 GB.
+2. :func:`metrics`: xbar_t = sum q / sum p, Err(t), |D(t)|, jobs in queue, makespan and
+   job sojourn times (the definitions of ``lb_consensus.core.sim``).
+3. :func:`ledger`: jobs mode, job by job (every job completed once, queued or in flight;
+   double completions, completions by an agent that did not hold it, lost jobs, jobs from
+   nowhere; per agent counts against the last LoadStamped). Paper (fluid) mode: the work
+   ledger (the fluid protocol creates and destroys work).
+4. :func:`estimates`: delay distribution p_k (per link and overall), link frequencies, the
+   measurement noise (from the residual of the published control against the control
+   recomputed from the true queues, the delays used and the weights), the network latency.
+5. :func:`compare_theory`: measured against averaged trajectories (nominal scenario and the
+   scenario rebuilt from the estimates), time to eps-consensus against T(eps), the step
+   condition and the paper's assumptions A1-A3.
+
+Conventions as in ``lb_consensus.core.scenario``: agents 0..n-1, link (source j, target i) means
+i hears j; ticks 0..T-1 are the ticks of the LoadStamped in the bag.
+"""
+
+from lb_consensus.analysis.compare import compare_theory, estimated_scenario
+from lb_consensus.analysis.estimates import estimates
+from lb_consensus.analysis.ledger import ledger
+from lb_consensus.analysis.metrics import metrics
+from lb_consensus.analysis.run import AnalysisError, load_run, Run
+from lb_consensus.analysis.summary import analyse_run, summary_rows
+
+__all__ = ['AnalysisError', 'Run', 'analyse_run', 'compare_theory', 'estimated_scenario',
+           'estimates', 'ledger', 'load_run', 'metrics', 'summary_rows']

@@ -1,0 +1,208 @@
+"""What a run shows of its environment: delays, links, noise, latency."""
+
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from lb_consensus.core import protocol
+from lb_consensus.analysis.run import Run
+
+__all__ = ['estimates']
+
+
+# -- estimates ------------------------------------------------------------------------------
+
+def estimates(run: Run) -> dict[str, Any]:
+    """p_k per link and overall, link frequencies, noise level, network latency."""
+    return {'delays': _delay_estimate(run), 'links': _link_estimate(run),
+            'noise': _noise_estimate(run), 'latency': _latency(run)}
+
+
+def _delay_estimate(run: Run) -> dict[str, Any]:
+    D = run.delays
+    nominal = list(run.scenario.measurement.delay_probabilities)
+    dmax = run.scenario.measurement.max_delay
+    if not len(D['delay']):
+        return {'samples': 0, 'nominal': nominal, 'nominal_max': dmax, 'p_k': None,
+                'observed_max': None, 'per_link': []}
+    d = D['delay']
+    neg = int((d < 0).sum())
+    d = np.maximum(d, 0)
+    kmax = int(d.max())
+    counts = np.bincount(d, minlength=max(kmax, dmax) + 1)
+    per_link = []
+    key = D['neighbor'] * run.n + D['agent']
+    for k in np.unique(key).tolist():
+        sel = key == k
+        c = np.bincount(d[sel], minlength=len(counts))
+        per_link.append({'source': int(k // run.n), 'target': int(k % run.n),
+                         'samples': int(sel.sum()), 'counts': [int(v) for v in c],
+                         'p_k': [float(v) for v in c / c.sum()]})
+    return {'samples': int(d.size), 'negative': neg, 'counts': [int(v) for v in counts],
+            'p_k': [float(v) for v in counts / counts.sum()], 'nominal': nominal,
+            'nominal_max': dmax, 'observed_max': kmax, 'mean': float(d.mean()),
+            'nominal_mean': float(np.dot(np.arange(len(nominal)), nominal)),
+            'per_link': per_link}
+
+
+def _link_estimate(run: Run) -> dict[str, Any]:
+    scen = run.scenario
+    N = int(run.topo_present.sum())
+    src, dst, prob = scen.links.edge_arrays(scen.n)
+    out: dict[str, Any] = {'ticks_observed': N, 'kind': scen.links.kind, 'edges': []}
+    if N == 0:
+        return out
+    n = scen.n
+    tick_ok = (run.topo_tick >= 0) & (run.topo_tick < run.ticks)
+    key = run.topo_src[tick_ok] * n + run.topo_dst[tick_ok]
+    tks = run.topo_tick[tick_ok]
+    emax = {int(s) * n + int(d): e for e, (s, d) in enumerate(zip(src, dst))}
+    in_emax = np.isin(key, np.fromiter(emax, dtype=np.int64, count=len(emax)))
+    out['links_outside_E_max'] = int((~in_emax).sum()) if scen.links.kind == 'list' else 0
+    # open matrix (ticks observed x E_max edges)
+    obs_ticks = np.flatnonzero(run.topo_present)
+    row_of = np.full(run.ticks, -1)
+    row_of[obs_ticks] = np.arange(N)
+    E = len(src)
+    open_ = np.zeros((N, E), dtype=bool)
+    ek = np.array([emax.get(int(k), -1) for k in key[in_emax].tolist()], dtype=np.int64) \
+        if E <= 4096 else np.searchsorted(np.array(sorted(emax)), key[in_emax])
+    if E > 4096:  # map sorted keys back to edge numbers
+        order_keys = np.array(sorted(emax))
+        edge_num = np.array([emax[int(k)] for k in order_keys])
+        ek = edge_num[ek]
+    open_[row_of[tks[in_emax]], ek] = True
+    freq = open_.mean(axis=0)
+    edges = []
+    for e in range(E):
+        p = float(prob[e])
+        sd = math.sqrt(p * (1 - p) / N) if 0 < p < 1 else 0.0
+        z = (freq[e] - p) / sd if sd > 0 else (0.0 if abs(freq[e] - p) < 1e-12 else math.inf)
+        edges.append({'source': int(src[e]), 'target': int(dst[e]), 'nominal': p,
+                      'frequency': float(freq[e]), 'z': float(z)})
+    out['edges'] = edges
+    out['max_abs_z'] = float(max((abs(e['z']) for e in edges), default=0.0))
+    # A2b: independence of the random links (pairwise and over time)
+    rnd = [e for e in range(E) if 0 < prob[e] < 1]
+    pairs = []
+    for a in range(len(rnd)):
+        for b in range(a + 1, len(rnd)):
+            x, y = open_[:, rnd[a]].astype(float), open_[:, rnd[b]].astype(float)
+            if x.std() > 0 and y.std() > 0:
+                pairs.append({'links': [[int(src[rnd[a]]), int(dst[rnd[a]])],
+                                        [int(src[rnd[b]]), int(dst[rnd[b]])]],
+                              'correlation': float(np.corrcoef(x, y)[0, 1])})
+    lag = []
+    for e in rnd:
+        x = open_[:, e].astype(float)
+        if N > 2 and x[1:].std() > 0 and x[:-1].std() > 0:
+            lag.append({'link': [int(src[e]), int(dst[e])],
+                        'lag1_autocorrelation': float(np.corrcoef(x[1:], x[:-1])[0, 1])})
+    bound = 3.0 / math.sqrt(N) if N else math.inf
+    out['independence'] = {
+        'pairs': pairs[:50], 'lag1': lag[:50], 'bound_3_over_sqrt_N': bound,
+        'holds': bool(all(abs(p['correlation']) <= bound for p in pairs)
+                      and all(abs(v['lag1_autocorrelation']) <= bound for v in lag)),
+        'random_links': len(rnd)}
+    if scen.links.kind == 'ring_random':
+        extra = int((~in_emax).sum())
+        pairs_n = n * (n - 1) / 2
+        out['extra_pair_frequency'] = float(extra / 2 / N / pairs_n) if N else None
+        out['extra_pair_nominal'] = scen.links.extra_pair_probability(n)
+    return out
+
+
+def _noise_estimate(run: Run) -> dict[str, Any]:
+    """sigma from control residuals: r = published - recomputed from true queues and delays.
+
+    The LoadStamped of tick t carries the control of tick t - 1: u = alpha p_i sum_j b_ij
+    ((q_j(t-1-d_j) + e_j) / p_j - (q_i(t-1) + e_i) / p_i). So r = alpha p_i (sum_j b_ij e_j
+    / p_j - e_i sum_j b_ij / p_i), with Var r = s_nb^2 A + s_own^2 B, A = alpha^2 p_i^2
+    sum_j b_ij^2 / p_j^2, B = alpha^2 (sum_j b_ij)^2: least squares for (s_nb^2, s_own^2)
+    and the pooled sigma^2 = mean(r^2 / (A + B)) when both are equal (the scenarios' case).
+    """
+    meas = run.scenario.measurement
+    nominal = {'kind': meas.noise, 'sigma_own': meas.sigma_own,
+               'sigma_neighbor': meas.sigma_neighbor}
+    D = run.delays
+    if not len(D['delay']):
+        return {'identifiable': False, 'nominal': nominal,
+                'note': 'no LinkDelay in the bag: the noise is not identifiable; nominal given'}
+    T, n = run.ticks, run.n
+    q, p = run.loads['queue_length'], run.loads['productivity']
+    ctrl, step = run.loads['control'], run.loads['step_size']
+    t = D['tick']
+    i, j, d = D['agent'], D['neighbor'], D['delay']
+    ok = (t + 1 < T) & (t - d >= 0) & (i < n) & (j < n) & (j >= 0) & (i >= 0)
+    t, i, j, d = t[ok], i[ok], j[ok], d[ok]
+    qj = q[t - d, j]
+    pj = p[t - d, j]
+    qi = q[t, i]
+    pi = p[t, i]
+    b = protocol.edge_weights(run.scenario.protocol.weights, pj, pi)
+    term = b * (qj / pj - qi / pi)
+    b2 = b * b / (pj * pj)
+    # group by (agent, tick)
+    g = t * n + i
+    order = np.argsort(g, kind='stable')
+    gs = g[order]
+    uniq, start = np.unique(gs, return_index=True)
+    sum_term = np.add.reduceat(term[order], start)
+    sum_b = np.add.reduceat(b[order], start)
+    sum_b2 = np.add.reduceat(b2[order], start)
+    gt, gi = uniq // n, uniq % n
+    alpha = step[gt + 1, gi]
+    pp = p[gt, gi]
+    recomputed = alpha * pp * sum_term
+    published = ctrl[gt + 1, gi]
+    r = published - recomputed
+    A = alpha ** 2 * pp ** 2 * sum_b2
+    B = alpha ** 2 * sum_b ** 2
+    good = np.isfinite(r) & np.isfinite(A) & np.isfinite(B) & (A + B > 0)
+    # in the fluid mode an agent's control is 0 when its queue clip... (kept as published)
+    r, A, B = r[good], A[good], B[good]
+    if r.size < 3:
+        return {'identifiable': False, 'nominal': nominal, 'samples': int(r.size),
+                'note': 'too few (agent, tick) samples with both queues in the bag'}
+    pooled = float(np.mean(r * r / (A + B)))
+    M = np.stack([A, B], axis=1)
+    try:
+        sol, *_ = np.linalg.lstsq(M, r * r, rcond=None)
+        s_nb2, s_own2 = float(sol[0]), float(sol[1])
+    except np.linalg.LinAlgError:
+        s_nb2 = s_own2 = float('nan')
+    z = r / np.sqrt(A + B)
+    mean_z = float(z.mean())
+    return {
+        'identifiable': True, 'nominal': nominal, 'samples': int(r.size),
+        'sigma': math.sqrt(max(pooled, 0.0)),
+        'sigma_neighbor': math.sqrt(s_nb2) if s_nb2 >= 0 else None,
+        'sigma_own': math.sqrt(s_own2) if s_own2 >= 0 else None,
+        'residual_mean_over_sd': mean_z,
+        'centred_z': float(mean_z * math.sqrt(r.size) / max(float(z.std()), 1e-300)),
+        'residual_rms': float(np.sqrt(np.mean(r * r))),
+        'note': ('from the residual of LoadStamped.control against the control recomputed '
+                 'from the true queues, the delays of LinkDelay and the weights'),
+    }
+
+
+def _latency(run: Run) -> dict[str, Any]:
+    ok = run.present & (run.stamp_ns > 0) & (run.recv_ns > 0)
+    if not ok.any():
+        return {'samples': 0}
+    ms = (run.recv_ns[ok] - run.stamp_ns[ok]) / 1e6
+    per = [float(np.median((run.recv_ns[ok[:, i], i] - run.stamp_ns[ok[:, i], i]) / 1e6))
+           if ok[:, i].any() else None for i in range(run.n)]
+    tick_ms = run.tick_period * 1e3
+    return {'samples': int(ms.size), 'mean_ms': float(ms.mean()),
+            'median_ms': float(np.median(ms)), 'p95_ms': float(np.percentile(ms, 95)),
+            'p99_ms': float(np.percentile(ms, 99)), 'max_ms': float(ms.max()),
+            'min_ms': float(ms.min()), 'tick_ms': tick_ms,
+            'over_half_tick': float((ms > tick_ms / 2).mean()),
+            'per_agent_median_ms': per,
+            'note': 'bag (recorder receive) time minus LoadStamped.header.stamp',
+            'values_ms': ms}

@@ -1,0 +1,113 @@
+"""The whole analysis of a run, and its rows for the report."""
+
+
+from __future__ import annotations
+
+from typing import Any
+
+
+from lb_consensus.analysis.compare import compare_theory
+from lb_consensus.analysis.estimates import estimates
+from lb_consensus.analysis.ledger import ledger
+from lb_consensus.analysis.metrics import metrics
+from lb_consensus.analysis.run import Run
+
+__all__ = ['analyse_run', 'summary_rows']
+
+
+# -- everything ---------------------------------------------------------------------------
+
+def analyse_run(run: Run, eps: tuple[float, ...] = (0.1, 1.0)) -> dict[str, Any]:
+    """metrics, ledger, estimates and the comparison of one run (arrays included)."""
+    met = metrics(run)
+    led = ledger(run)
+    est = estimates(run)
+    cmp = compare_theory(run, met, est, eps)
+    return {'run': run, 'metrics': met, 'ledger': led, 'estimates': est, 'compare': cmp}
+
+
+def summary_rows(result: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(figure, predicted, measured) rows of the predicted-against-measured table."""
+    run, met, led, est, cmp = (result[k] for k in ('run', 'metrics', 'ledger', 'estimates',
+                                                    'compare'))
+    nom = cmp['models']['nominal']
+    estd = cmp['models']['estimated']
+    rows: list[tuple[str, str, str]] = []
+    for e in cmp['eps']:
+        T = (nom.get('T') or {}).get(str(e), {})
+        meas = cmp['measured_time_to_eps'][str(e)]
+        avg_t = (nom.get('averaged_time_to_eps') or {}).get(str(e))
+        for variant in ('printed', 'protocol'):
+            v = T.get(variant) if T else None
+            rows.append((f'T({e:g}) [{variant}], ticks',
+                         _f(v['T_ticks'] if v else None, '.1f'),
+                         _never(meas, T.get('protocol') is not None, run.ticks)))
+        rows.append((f'T({e:g}) of the averaged model (nominal), ticks', _f(avg_t, 'd'),
+                     _never(meas, True, run.ticks)))
+    dn = nom.get('distance', {})
+    de = estd.get('distance', {})
+    # Theorems 2-4 bound E max_t ||x_t - xbar(tau_t)||^2 by C1 e^{C2 tau} alpha with
+    # constants the paper does not give: the prediction is 'small, of order alpha'
+    rows.append(('max_t ||x_t - xbar(tau_t)||^2 (nominal / estimated model)',
+                 'O(alpha) (Thm. 4; C1, C2 not given)',
+                 f'{_f(dn.get("max"), ".4g")} / {_f(de.get("max"), ".4g")} at tick '
+                 f'{dn.get("tick_of_max", "?")} ({dn.get("trend", "?")})'))
+    rows.append(('last tick ||x_t - xbar(tau_t)||^2 (nominal / estimated)',
+                 'O(alpha)', f'{_f(dn.get("final"), ".4g")} / {_f(de.get("final"), ".4g")}'))
+    d = est['delays']
+    if d.get('p_k'):
+        rows.append(('delay p_k', _list(d['nominal']), _list(d['p_k'])))
+        rows.append(('max delay (ticks)', str(d['nominal_max']), str(d['observed_max'])))
+    lk = est['links']
+    for e in lk.get('edges', []):
+        if 0 < e['nominal'] < 1:
+            rows.append((f'P(link {e["source"]}->{e["target"]})', f'{e["nominal"]:.3f}',
+                         f'{e["frequency"]:.3f} (z {e["z"]:+.2f})'))
+    nz = est['noise']
+    rows.append(('noise sigma', f'{nz["nominal"]["sigma_own"]:g} ({nz["nominal"]["kind"]})',
+                 _f(nz.get('sigma'), '.3f') if nz.get('identifiable') else 'not identifiable'))
+    lat = est['latency']
+    if lat.get('samples'):
+        rows.append(('network latency ms (median / p95 / max)', '-',
+                     f'{lat["median_ms"]:.2f} / {lat["p95_ms"]:.2f} / {lat["max_ms"]:.2f}'))
+    sc = (nom.get('step_condition') or {}).get('protocol', {})
+    if sc:
+        rows.append(('step condition alpha < 1/d_max', f'{sc["alpha"]:g} < '
+                     f'{_f(sc["bound"], ".4g")}', 'holds' if sc['holds'] else 'violated'))
+    rows.append(('final Err(t) / |D(t)|', '-',
+                 f'{met["final"]["err"]:.4g} / {met["final"]["max_dev"]:.4g}'))
+    rows.append(('mean-square floor (last 50 ticks)', '-', f'{cmp["mean_square_floor"]:.4g}'))
+    if led['kind'] == 'jobs':
+        s = led['status']
+        rows.append(('job ledger', 'balanced',
+                     ('balanced' if led['balanced'] else 'NOT balanced')
+                     + ('' if led.get('bag_complete', True) else ' - bag incomplete')
+                     + f' ({s["arrived"]} jobs: {s["completed"]} completed, {s["queued"]} '
+                     f'queued, {s["in_flight"]} in flight)'))
+    else:
+        rows.append(('work created by the fluid protocol', '0 if conserving',
+                     f'{led["created_work"]:.4g}'))
+    rows.append(('makespan (ticks)', '-', _f(met['makespan'], 'd') if met['makespan']
+                 is not None else f'not reached in {run.ticks} ticks'))
+    rows.append(('inside the paper\'s assumptions', '-',
+                 'yes' if cmp['assumptions']['inside'] else 'no'))
+    return rows
+
+
+def _f(v: Any, spec: str) -> str:
+    if v is None:
+        return '-'
+    try:
+        if spec == 'd':
+            return f'{int(v)}'
+        return format(float(v), spec)
+    except (TypeError, ValueError):
+        return str(v)
+
+
+def _never(meas: int | None, _: bool, ticks: int) -> str:
+    return str(meas) if meas is not None else f'not within {ticks} ticks'
+
+
+def _list(v: list[float]) -> str:
+    return '[' + ', '.join(f'{x:.3f}' for x in v) + ']'

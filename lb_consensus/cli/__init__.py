@@ -1,0 +1,1 @@
+"""The console scripts (lb-*): argument parsing, output, exit codes. Nothing imports them."""
