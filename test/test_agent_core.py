@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from conftest import REPO
-from lb_consensus.core import sim, workload
+from lb_consensus.core import workload
 from lb_consensus.core.agent_core import (AgentConfig, AgentCore, AgentQueue, JobRecord,
                                      MeasurementRefused)
 from lb_consensus.core.jobs import JobQueues

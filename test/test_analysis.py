@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lb_consensus import analysis, bags
-from lb_consensus.core import sim, workload
+from lb_consensus.core import workload
 from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord
 from lb_consensus.analysis import AnalysisError
 from lb_consensus.cli.analyze import main as cli

@@ -1,4 +1,4 @@
-"""scripts/test_stress.sh: repetitions beside busy loops, a verdict per repetition, no loop left."""
+"""scripts/test_stress.sh: repetitions beside busy loops, a verdict each, no loop left behind."""
 
 from __future__ import annotations
 

@@ -232,7 +232,9 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
 # -- text -----------------------------------------------------------------------------------
 
 def _md_table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> str:
-    esc = (lambda s: str(s).replace('|', '\\|'))
+    def esc(s) -> str:
+        return str(s).replace('|', '\\|')
+
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     lines += ['| ' + ' | '.join(esc(c) for c in r) + ' |' for r in rows]
     return '\n'.join(lines)

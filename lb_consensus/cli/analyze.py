@@ -21,15 +21,15 @@ from pathlib import Path
 import sys
 from typing import Any
 
+from lb_consensus.cli.errors import command, Parser, UsageError
+
 __all__ = ['main', 'default_out']
 
 PROG = 'lb-analyze'
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2
-        print(f'{PROG}: {message}', file=sys.stderr)
-        raise SystemExit(2)
+class _Parser(Parser):
+    pass
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -72,74 +72,56 @@ def _print_table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> None:
             print('  '.join('-' * w for w in widths))
 
 
+@command(PROG)
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     eps = tuple(args.eps)
     for e in eps:
         if not (math.isfinite(e) and e > 0):
-            print(f'{PROG}: --eps: {e!r} is not allowed; expected numbers > 0', file=sys.stderr)
-            return 2
+            raise UsageError(f'--eps: {e!r} is not allowed; expected numbers > 0')
     if args.bag is None and args.compare is None:
-        print(f'{PROG}: a bag is required (lb-analyze BAG, or --compare BAG_A --compare-with '
-              'BAG_B)', file=sys.stderr)
-        return 2
+        raise UsageError('a bag is required (lb-analyze BAG, or --compare BAG_A --compare-with '
+                         'BAG_B)')
     if args.bag is None and args.compare_with is None:
-        print(f'{PROG}: --compare {args.compare} alone: give the second bag with '
-              '--compare-with BAG_B, or lb-analyze BAG_A --compare BAG_B', file=sys.stderr)
-        return 2
+        raise UsageError(f'--compare {args.compare} alone: give the second bag with '
+                         '--compare-with BAG_B, or lb-analyze BAG_A --compare BAG_B')
     if args.bag is not None and args.compare_with is not None:
-        print(f'{PROG}: --compare-with {args.compare_with}: use either BAG --compare BAG_B or '
-              '--compare BAG_A --compare-with BAG_B', file=sys.stderr)
-        return 2
-    from lb_consensus.analysis import AnalysisError
-    try:
-        from lb_consensus.analysis import report
-        if args.bag is not None and args.compare is None:
-            result = _analyse(args.bag, eps)
-            out = args.out or default_out(args.bag)
-            path = report.write_report(result, out)
-            if args.json:
-                print(json.dumps({**report.numbers(result), 'report': str(path)}, indent=1))
-            else:
-                from lb_consensus.analysis import summary_rows
-                run = result['run']
-                print(f'{run.path}: {run.scenario.name}, {run.mode} mode, {run.n} agents, '
-                      f'{run.ticks} ticks')
-                _print_table(summary_rows(result), ('figure', 'predicted', 'measured'))
-                print(f'report: {path}')
-            return 0
-        bag_a, bag_b = (args.bag, args.compare) if args.bag is not None else \
-            (args.compare, args.compare_with)
-        a = _analyse(bag_a, eps)
-        b = _analyse(bag_b, eps)
-        out = args.out or default_out(bag_a, f'vs_{Path(bag_b).resolve().name}')
-        report.write_report(a, out / 'A')
-        report.write_report(b, out / 'B')
-        path = report.write_comparison(a, b, out)
+        raise UsageError(f'--compare-with {args.compare_with}: use either BAG --compare BAG_B '
+                         'or --compare BAG_A --compare-with BAG_B')
+    from lb_consensus.analysis import report
+    if args.bag is not None and args.compare is None:
+        result = _analyse(args.bag, eps)
+        out = args.out or default_out(args.bag)
+        path = report.write_report(result, out)
         if args.json:
-            print(json.dumps({'A': report.numbers(a), 'B': report.numbers(b),
-                              'report': str(path)}, indent=1))
+            print(json.dumps({**report.numbers(result), 'report': str(path)}, indent=1))
         else:
             from lb_consensus.analysis import summary_rows
-            rb = {r[0]: r[2] for r in summary_rows(b)}
-            rows = [(r[0], r[1], r[2], rb.get(r[0], '-')) for r in summary_rows(a)]
-            print(f'A: {bag_a}\nB: {bag_b}')
-            _print_table(rows, ('figure', 'predicted (A)', 'A', 'B'))
+            run = result['run']
+            print(f'{run.path}: {run.scenario.name}, {run.mode} mode, {run.n} agents, '
+                  f'{run.ticks} ticks')
+            _print_table(summary_rows(result), ('figure', 'predicted', 'measured'))
             print(f'report: {path}')
         return 0
-    except AnalysisError as err:
-        print(f'{PROG}: {err}', file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f'{PROG}: {err}', file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f'{PROG}: interrupted', file=sys.stderr)
-        return 130
-    except Exception as err:  # noqa: BLE001 - never a traceback
-        print(f'{PROG}: internal error: {type(err).__name__}: {err}'.splitlines()[0],
-              file=sys.stderr)
-        return 1
+    bag_a, bag_b = (args.bag, args.compare) if args.bag is not None else \
+        (args.compare, args.compare_with)
+    a = _analyse(bag_a, eps)
+    b = _analyse(bag_b, eps)
+    out = args.out or default_out(bag_a, f'vs_{Path(bag_b).resolve().name}')
+    report.write_report(a, out / 'A')
+    report.write_report(b, out / 'B')
+    path = report.write_comparison(a, b, out)
+    if args.json:
+        print(json.dumps({'A': report.numbers(a), 'B': report.numbers(b),
+                          'report': str(path)}, indent=1))
+    else:
+        from lb_consensus.analysis import summary_rows
+        rb = {r[0]: r[2] for r in summary_rows(b)}
+        rows = [(r[0], r[1], r[2], rb.get(r[0], '-')) for r in summary_rows(a)]
+        print(f'A: {bag_a}\nB: {bag_b}')
+        _print_table(rows, ('figure', 'predicted (A)', 'A', 'B'))
+        print(f'report: {path}')
+    return 0
 
 
 if __name__ == '__main__':

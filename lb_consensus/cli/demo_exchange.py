@@ -17,7 +17,8 @@ import subprocess
 import sys
 import time
 
-from lb_consensus.nodes.launch_plan import executable, LaunchError
+from lb_consensus.cli.errors import command, Parser
+from lb_consensus.nodes.launch_plan import executable
 
 __all__ = ['main', 'agent_command']
 
@@ -56,20 +57,16 @@ def positive_int(text: str) -> int:
     return value
 
 
+@command('lb-demo-exchange')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='lb-demo-exchange', description=__doc__.splitlines()[0])
+    parser = Parser(prog='lb-demo-exchange', description=__doc__.splitlines()[0])
     parser.add_argument('--agents', type=positive_int, default=6,
                         help='agents on the ring (default 6, the paper\'s six-node values)')
     parser.add_argument('--ticks', type=positive_int, default=30, help='ticks per agent')
     parser.add_argument('--period', type=float, default=0.1, help='seconds per tick')
     parser.add_argument('--out', type=Path, default=Path('runs/demo'),
                         help='where exchange.json goes (default runs/demo)')
-    args = parser.parse_args(argv)
-    try:
-        return _run(args, parser)
-    except LaunchError as err:
-        print(f'lb-demo-exchange: {err}', file=sys.stderr)
-        return 2
+    return _run(parser.parse_args(argv), parser)
 
 
 def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

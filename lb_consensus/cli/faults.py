@@ -27,7 +27,6 @@ Output: DIR/faults.json, DIR/faults.md, DIR/faults.png and each case's bag and l
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -41,8 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from lb_consensus.nodes.launch_plan import executable, LaunchError
-from lb_consensus.core.scenario import load_scenario, ScenarioError
+from lb_consensus.cli.errors import command, Parser
+from lb_consensus.nodes.launch_plan import executable
+from lb_consensus.core.scenario import load_scenario
 
 __all__ = ['CASES', 'main', 'run_case', 'recovery_ticks', 'rms_deviation']
 
@@ -412,8 +412,9 @@ def _plot(results: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
+@command('lb-faults', FaultError)
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='lb-faults', description=__doc__.splitlines()[0])
+    parser = Parser(prog='lb-faults', description=__doc__.splitlines()[0])
     parser.add_argument('cases', nargs='*', help=f'default: all of {", ".join(CASES)}')
     parser.add_argument('--config', type=Path, default=REPO / 'config' / 'faults_six_node.yaml')
     parser.add_argument('--out', type=Path, default=Path('runs/faults'))
@@ -425,30 +426,26 @@ def main(argv: list[str] | None = None) -> int:
                         'epsilon-consensus (load units)')
     parser.add_argument('--tick-period', type=float, default=0.1)
     args = parser.parse_args(argv)
-    try:
-        cases = args.cases or list(CASES)
-        bad = [c for c in cases if c not in CASES]
-        if bad:
-            raise FaultError(f'case {bad[0]!r} is not one of {", ".join(CASES)}')
-        load_scenario(args.config)
-        if args.fault_at * args.tick_period >= args.duration:
-            raise FaultError(f'--fault-at {args.fault_at} is after the run '
-                             f'({args.duration:g} s of {args.tick_period:g} s ticks)')
-        args.out.mkdir(parents=True, exist_ok=True)
-        results = []
-        for case in cases:
-            print(f'lb-faults: {case} ...', file=sys.stderr, flush=True)
-            r = run_case(case, args.out, config=args.config.resolve(), duration=args.duration,
-                         fault_at=args.fault_at, fault_ticks=args.fault_ticks, eps=args.eps,
-                         tick_period=args.tick_period)
-            results.append(r)
-            print(f'lb-faults: {case}: ' + (f'skipped ({r["skipped"]})' if 'skipped' in r else
-                  f'injected {r["jobs_injected"]}, lost {r["lost"]}, duplicated '
-                  f'{r["duplicated"]}, back to eps in {r["ticks_back_to_eps"]} ticks, '
-                  f'{r["wall_s"]} s'), file=sys.stderr, flush=True)
-    except (FaultError, LaunchError, ScenarioError) as err:
-        print(f'lb-faults: {err}', file=sys.stderr)
-        return 2
+    cases = args.cases or list(CASES)
+    bad = [c for c in cases if c not in CASES]
+    if bad:
+        raise FaultError(f'case {bad[0]!r} is not one of {", ".join(CASES)}')
+    load_scenario(args.config)
+    if args.fault_at * args.tick_period >= args.duration:
+        raise FaultError(f'--fault-at {args.fault_at} is after the run '
+                         f'({args.duration:g} s of {args.tick_period:g} s ticks)')
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for case in cases:
+        print(f'lb-faults: {case} ...', file=sys.stderr, flush=True)
+        r = run_case(case, args.out, config=args.config.resolve(), duration=args.duration,
+                     fault_at=args.fault_at, fault_ticks=args.fault_ticks, eps=args.eps,
+                     tick_period=args.tick_period)
+        results.append(r)
+        print(f'lb-faults: {case}: ' + (f'skipped ({r["skipped"]})' if 'skipped' in r else
+              f'injected {r["jobs_injected"]}, lost {r["lost"]}, duplicated '
+              f'{r["duplicated"]}, back to eps in {r["ticks_back_to_eps"]} ticks, '
+              f'{r["wall_s"]} s'), file=sys.stderr, flush=True)
     (args.out / 'faults.json').write_text(json.dumps(results, indent=2))
     (args.out / 'faults.md').write_text('# lb-faults\n\n' + _table(results) + '\n')
     _plot(results, args.out)

@@ -14,9 +14,10 @@ one launcher with its share of the agents (``--agents``) and its own topology ma
 all draw the same links from the seed); the primary also runs the job source and starts the
 run, the others (``--secondary``) wait for its RunControl. It waits until every agent hears
 its neighbours and the recorder hears everyone, then publishes the RunControl that fixes
-tick 0 half a second ahead: every node ticks at start + t * period on its own clock. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it
-stops the rest, closes the bag, prints where it is and a table of the agents, and exits
-non-zero if any child failed. Output (child logs, the agents' summaries) goes next to the
+tick 0 half a second ahead: every node ticks at start + t * period on its own clock. When
+the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it stops the rest,
+closes the bag, prints where it is and a table of the agents, and exits non-zero if any child
+failed. Output (child logs, the agents' summaries) goes next to the
 bag, or to runs/launch/<scenario> without one.
 """
 
@@ -31,8 +32,10 @@ import signal
 import subprocess
 import sys
 import time
+from typing import Any
 
-from lb_consensus.core.scenario import load_scenario, Scenario, ScenarioError
+from lb_consensus.core.scenario import load_scenario, Scenario
+from lb_consensus.cli.errors import command, Parser
 from lb_consensus.nodes.launch_plan import LaunchError, parse_agents, Plan, plan, shown
 
 __all__ = ['main']
@@ -108,8 +111,9 @@ def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
                       'nodes hear lb/control)')
 
 
+@command('lb-launch')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='lb-launch', description=__doc__.splitlines()[0])
+    parser = Parser(prog='lb-launch', description=__doc__.splitlines()[0])
     parser.add_argument('config', type=Path, help='scenario YAML file')
     parser.add_argument('--duration', type=float, help='seconds of ticking (default: the '
                         "scenario's ticks)")
@@ -139,12 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                         help='agents send each of them twice with probability P')
     parser.add_argument('--discovery-timeout', type=float, default=None,
                         help='seconds to wait for discovery (default 20 + n / 20)')
-    args = parser.parse_args(argv)
-    try:
-        return _run(args)
-    except (ScenarioError, LaunchError) as err:
-        print(f'lb-launch: {err}', file=sys.stderr)
-        return 2
+    return _run(parser.parse_args(argv))
 
 
 def _parse_kills(specs: list[str], names) -> list[tuple[float, str]]:
@@ -162,7 +161,8 @@ def _parse_kills(specs: list[str], names) -> list[tuple[float, str]]:
     return sorted(out)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
+    """The scenario, the ticks to run and this host's agents; LaunchError for a bad option."""
     scenario = load_scenario(args.config)
     if args.tick_period <= 0 or args.agents_per_process < 1:
         raise LaunchError('--tick-period must be > 0 and --agents-per-process >= 1')
@@ -182,16 +182,21 @@ def _run(args: argparse.Namespace) -> int:
     ticks = scenario.ticks
     if args.duration is not None:
         ticks = max(1, int(args.duration / args.tick_period))
-    config = args.config.resolve()
+    return scenario, ticks, share
+
+
+def _run(args: argparse.Namespace) -> int:
+    scenario, ticks, share = _check(args)
     bag = args.bag.resolve() if args.bag else None
     logs = (bag.parent / f'{bag.name}.logs') if bag else Path('runs/launch') / scenario.name
     logs.mkdir(parents=True, exist_ok=True)
     journal = (logs / 'journal').resolve() if args.restart or args.journal else None
     if journal is not None and journal.exists():
         shutil.rmtree(journal)  # a new run: no agent resumes an older run's state
-    p = plan(scenario, config, per_process=args.agents_per_process, mode=args.mode, bag=bag,
-             tick_period=args.tick_period, redistribution=not args.no_redistribution,
-             journal=journal, faults=(args.fault_drop, args.fault_duplicate), agents=share,
+    p = plan(scenario, args.config.resolve(), per_process=args.agents_per_process,
+             mode=args.mode, bag=bag, tick_period=args.tick_period,
+             redistribution=not args.no_redistribution, journal=journal,
+             faults=(args.fault_drop, args.fault_duplicate), agents=share,
              job_source=not args.secondary)
     kills = _parse_kills(args.kill, list(p.commands))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -203,111 +208,153 @@ def _run(args: argparse.Namespace) -> int:
           f'ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; logs in {logs}')
     for cmd in p.commands.values():
         print('  $ ' + shown(cmd))
-    procs: dict[str, subprocess.Popen] = {}
-    outs = {}
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-
-    from lb_consensus.nodes import topics
-    from lb_consensus_msgs.msg import RunControl
-    from lb_consensus.nodes.common import ns_to_stamp
-    from lb_consensus.nodes.qos import RUN_CONTROL_QOS
-
-    context = Context()
-    rclpy.init(context=context)
-    node = Node('lb_launch', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    interrupted = False
-    failed: list[str] = []
-    restarts: dict[str, int] = {}
-    killed: list[str] = []
-    t0 = time.monotonic()
+    run = _Launch(args, scenario, p, logs, bag is not None)
     try:
-        for name, cmd in p.commands.items():
-            outs[name] = open(logs / f'{name}.log', 'w')
-            procs[name] = subprocess.Popen(cmd, stdout=outs[name], stderr=subprocess.STDOUT,
-                                           start_new_session=True)
-        agents = [k for k in procs if k.startswith('agent')]
-        durable = agents + [k for k in procs if k == 'job_source']
-        timeout = args.discovery_timeout or 20.0 + scenario.n / 20
+        run.start_processes()
+        start_ns, ticks = run.start_run(ticks)
+        run.supervise(start_ns, ticks, kills)
+    except KeyboardInterrupt:
+        run.interrupted = True
+        print('lb-launch: interrupted; stopping', file=sys.stderr)
+    finally:
+        run.stop()
+    return run.report(journal, bag)
+
+
+class _Launch:
+    """One run's processes, from their start to their exit codes."""
+
+    def __init__(self, args: argparse.Namespace, scenario: Scenario, p: Plan, logs: Path,
+                 recorder: bool) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        self.args, self.scenario, self.plan, self.logs = args, scenario, p, logs
+        self.recorder = recorder
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.outs: dict[str, Any] = {}
+        self.interrupted = False
+        self.failed: list[str] = []
+        self.restarts: dict[str, int] = {}
+        self.killed: list[str] = []
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = Node('lb_launch', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.t0 = time.monotonic()
+
+    @property
+    def agents(self) -> list[str]:
+        return [k for k in self.procs if k.startswith('agent')]
+
+    def start_processes(self) -> None:
+        for name, cmd in self.plan.commands.items():
+            self.outs[name] = open(self.logs / f'{name}.log', 'w')
+            self.procs[name] = subprocess.Popen(cmd, stdout=self.outs[name],
+                                                stderr=subprocess.STDOUT,
+                                                start_new_session=True)
+
+    def start_run(self, ticks: int) -> tuple[int, int]:
+        """Tick 0 (ns) and the ticks: published here once all are discovered, or (on a
+        secondary host) the primary's."""
+        from lb_consensus_msgs.msg import RunControl
+        from lb_consensus.nodes import topics
+        from lb_consensus.nodes.common import ns_to_stamp
+        from lb_consensus.nodes.qos import RUN_CONTROL_QOS
+
+        args, node, procs = self.args, self.node, self.procs
+        timeout = args.discovery_timeout or 20.0 + self.scenario.n / 20
         if args.secondary:
-            start_ns, ticks = _wait_for_start(node, executor, RunControl, RUN_CONTROL_QOS,
+            start_ns, ticks = _wait_for_start(node, self.executor, RunControl, RUN_CONTROL_QOS,
                                               timeout=timeout, procs=procs)
             print(f'lb-launch: the primary started the run; tick 0 at '
                   f'{(start_ns - node.get_clock().now().nanoseconds) / 1e9:+.1f} s')
-        else:
-            # who reads lb/control: every agent (or the one host of each agent_host process),
-            # the topology manager, the job source and the recorder here, and at least the
-            # topology manager of each other host
-            hosts = len([k for k in procs if k.startswith('agents_')])
-            here = hosts if hosts else len(agents)
-            expected = here + len(procs) - len(agents) + (args.hosts - 1)
-            _wait_for_discovery(node, executor, scenario, recorder=bag is not None,
-                                expected_control=expected, managers=args.hosts,
-                                timeout=timeout, procs=procs)
-            discovered = time.monotonic() - t0
-            pub = node.create_publisher(RunControl, topics.CONTROL_TOPIC, RUN_CONTROL_QOS)
-            start_ns = node.get_clock().now().nanoseconds + int(DISCOVERY_MARGIN_S * 1e9)
-            msg = RunControl(start_time=ns_to_stamp(start_ns), tick_period=args.tick_period,
-                             ticks=ticks, scenario_name=scenario.name,
-                             scenario_yaml=scenario.source,
-                             mode=args.mode or scenario.protocol.mode)
-            msg.header.stamp = node.get_clock().now().to_msg()
-            pub.publish(msg)
-            print(f'lb-launch: all {len(procs)} processes discovered in {discovered:.1f} s; '
-                  f'tick 0 at +{DISCOVERY_MARGIN_S} s', flush=True)
-        start_mono = time.monotonic() + (start_ns - node.get_clock().now().nanoseconds) / 1e9
+            return start_ns, ticks
+        # who reads lb/control: every agent (or the one host of each agent_host process),
+        # the topology manager, the job source and the recorder here, and at least the
+        # topology manager of each other host
+        hosts = len([k for k in procs if k.startswith('agents_')])
+        here = hosts if hosts else len(self.agents)
+        expected = here + len(procs) - len(self.agents) + (args.hosts - 1)
+        _wait_for_discovery(node, self.executor, self.scenario, recorder=self.recorder,
+                            expected_control=expected, managers=args.hosts,
+                            timeout=timeout, procs=procs)
+        discovered = time.monotonic() - self.t0
+        pub = node.create_publisher(RunControl, topics.CONTROL_TOPIC, RUN_CONTROL_QOS)
+        start_ns = node.get_clock().now().nanoseconds + int(DISCOVERY_MARGIN_S * 1e9)
+        msg = RunControl(start_time=ns_to_stamp(start_ns), tick_period=args.tick_period,
+                         ticks=ticks, scenario_name=self.scenario.name,
+                         scenario_yaml=self.scenario.source,
+                         mode=args.mode or self.scenario.protocol.mode)
+        msg.header.stamp = node.get_clock().now().to_msg()
+        pub.publish(msg)
+        print(f'lb-launch: all {len(procs)} processes discovered in {discovered:.1f} s; '
+              f'tick 0 at +{DISCOVERY_MARGIN_S} s', flush=True)
+        return start_ns, ticks
+
+    def supervise(self, start_ns: int, ticks: int, kills: list[tuple[float, str]]) -> None:
+        """Until the agents are done: the --kill schedule, restarts from the journals."""
+        args, procs, agents = self.args, self.procs, self.agents
+        durable = agents + [k for k in procs if k == 'job_source']
+        now_ns = self.node.get_clock().now().nanoseconds
+        start_mono = time.monotonic() + (start_ns - now_ns) / 1e9
         end = start_mono + ticks * args.tick_period + EXIT_MARGIN_S
         while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
-            executor.spin_once(timeout_sec=0.1)
+            self.executor.spin_once(timeout_sec=0.1)
             while kills and time.monotonic() >= start_mono + kills[0][0]:
                 when, name = kills.pop(0)
                 if procs[name].poll() is None:
                     procs[name].kill()
-                    killed.append(name)
+                    self.killed.append(name)
                     print(f'lb-launch: --kill: SIGKILL {name} at +{when:g} s (tick '
                           f'{int(when / args.tick_period)})', flush=True)
             if args.restart:
-                _restart_crashed(procs, durable, p, outs, restarts)
-        late = [k for k in agents if procs[k].poll() is None]
-        if late:
-            failed += [f'{k}: still running after its ticks' for k in late]
-    except KeyboardInterrupt:
-        interrupted = True
-        print('lb-launch: interrupted; stopping', file=sys.stderr)
-    finally:
+                _restart_crashed(procs, durable, self.plan, self.outs, self.restarts)
+        self.failed += [f'{k}: still running after its ticks' for k in agents
+                        if procs[k].poll() is None]
+
+    def stop(self) -> None:
+        """Agents first, then the rest; the recorder closes its bag by itself."""
+        import rclpy
+
+        procs = self.procs
         rest = [k for k in procs if not k.startswith('agent')]
-        _stop(procs, [k for k in procs if k.startswith('agent')], 5.0)
+        _stop(procs, self.agents, 5.0)
         _stop(procs, [k for k in rest if k != 'bag_recorder'], 5.0)
         if 'bag_recorder' in procs:
             # it closes the bag by itself once the run is over and the stream is quiet
-            _wait_exit(procs['bag_recorder'], 0.5 if interrupted else 40.0)
+            _wait_exit(procs['bag_recorder'], 0.5 if self.interrupted else 40.0)
             _stop(procs, ['bag_recorder'], 10.0)
-        for f in outs.values():
+        for f in self.outs.values():
             f.close()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-    for name, count in restarts.items():
-        print(f'lb-launch: {name} crashed and was restarted {count} time(s) from its journal')
-    for name, proc in procs.items():
-        if name in killed and name not in restarts:
-            continue  # killed on purpose and not restarted
-        if proc.returncode not in (0, -signal.SIGINT) and not interrupted:
-            failed.append(f'{name}: exit code {proc.returncode} (log: {logs / (name + ".log")})')
-    summaries = _summaries(logs, procs)
-    (logs / 'summaries.json').write_text(json.dumps(summaries, indent=2))
-    _print_table(summaries)
-    if journal is not None:
-        print(f'lb-launch: journals in {journal}')
-    if bag is not None:
-        print(f'lb-launch: bag written to {bag}')
-    for line in failed:
-        print(f'lb-launch: FAILED {line}', file=sys.stderr)
-    return 130 if interrupted else (1 if failed else 0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def report(self, journal: Path | None, bag: Path | None) -> int:
+        """Restarts, exit codes, the agents' table; the exit code of lb-launch."""
+        for name, count in self.restarts.items():
+            print(f'lb-launch: {name} crashed and was restarted {count} time(s) from its '
+                  'journal')
+        for name, proc in self.procs.items():
+            if name in self.killed and name not in self.restarts:
+                continue  # killed on purpose and not restarted
+            if proc.returncode not in (0, -signal.SIGINT) and not self.interrupted:
+                self.failed.append(f'{name}: exit code {proc.returncode} '
+                                   f'(log: {self.logs / (name + ".log")})')
+        summaries = _summaries(self.logs, self.procs)
+        (self.logs / 'summaries.json').write_text(json.dumps(summaries, indent=2))
+        _print_table(summaries)
+        if journal is not None:
+            print(f'lb-launch: journals in {journal}')
+        if bag is not None:
+            print(f'lb-launch: bag written to {bag}')
+        for line in self.failed:
+            print(f'lb-launch: FAILED {line}', file=sys.stderr)
+        return 130 if self.interrupted else (1 if self.failed else 0)
 
 
 def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs) -> tuple[int, int]:

@@ -17,7 +17,6 @@ Runs the theory and the simulator on the shipped scenarios and writes, under ``-
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 import sys
@@ -26,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from lb_consensus.core.scenario import load_scenario, Scenario, ScenarioError, StepSize
+from lb_consensus.cli.errors import command, Parser
+from lb_consensus.core.scenario import load_scenario, Scenario, StepSize
 from lb_consensus.core import measures, sim, theory
 
 __all__ = ['main']
@@ -351,8 +351,9 @@ def write_report(out: Path, numbers: dict[str, Any]) -> Path:
     return path
 
 
+@command('lb-paper')
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog='lb-paper', description=__doc__.splitlines()[0])
+    parser = Parser(prog='lb-paper', description=__doc__.splitlines()[0])
     parser.add_argument('--out', type=Path, default=Path('runs/paper'))
     parser.add_argument('--quick', action='store_true', help='short runs (for tests)')
     parser.add_argument('--skip-ring', action='store_true', help='leave out 1024 agents')
@@ -363,19 +364,15 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_ring:
         parts.append(('ring_1024', ring_1024))
     numbers: dict[str, Any] = {}
-    try:
-        for name, fn in parts:
-            t0 = time.monotonic()
-            print(f'lb-paper: {name} ...', file=sys.stderr, flush=True)
-            result = fn(args.out, args.quick)
-            if name == 'ring_1024':
-                numbers.update(result)
-            else:
-                numbers[name] = result
-            print(f'lb-paper: {name} done in {time.monotonic() - t0:.1f} s', file=sys.stderr)
-    except ScenarioError as err:
-        print(f'lb-paper: {err}', file=sys.stderr)
-        return 2
+    for name, fn in parts:
+        t0 = time.monotonic()
+        print(f'lb-paper: {name} ...', file=sys.stderr, flush=True)
+        result = fn(args.out, args.quick)
+        if name == 'ring_1024':
+            numbers.update(result)
+        else:
+            numbers[name] = result
+        print(f'lb-paper: {name} done in {time.monotonic() - t0:.1f} s', file=sys.stderr)
     (args.out / 'numbers.json').write_text(json.dumps(numbers, indent=2, default=float) + '\n')
     report = write_report(args.out, numbers)
     print(report.read_text())

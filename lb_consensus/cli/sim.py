@@ -21,22 +21,19 @@ import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 import sys  # noqa: E402
 
-from lb_consensus.core.scenario import MODES, ScenarioError, load_scenario  # noqa: E402
+from lb_consensus.cli.errors import command, UsageError  # noqa: E402
+from lb_consensus.core.scenario import MODES, load_scenario  # noqa: E402
 
 __all__ = ['main']
 
 LONG_RUN = 5e7  # agent-ticks above which the progress bar is on by default (on a terminal)
 
 
-class _UsageError(Exception):
-    """A bad command line; the message is printed as one line."""
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse that raises instead of printing usage and exiting."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise _UsageError(message)
+        raise UsageError(message)
 
 
 def _int_at_least(low: int):
@@ -101,37 +98,27 @@ def _text(summary: dict, out: Path) -> str:
     return '\n'.join(lines)
 
 
+@command('lb-sim')
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``lb-sim``; returns the exit status (2 for bad input)."""
-    try:
-        args = _parser().parse_args(argv)
-    except _UsageError as err:
-        print(f'lb-sim: {err}', file=sys.stderr)
-        return 2
-    try:
-        scenario = load_scenario(args.config)
-        if args.seed is not None:
-            scenario = scenario.with_changes(seed=args.seed)
-        from lb_consensus.core.sim import simulate
+    args = _parser().parse_args(argv)
+    scenario = load_scenario(args.config)
+    if args.seed is not None:
+        scenario = scenario.with_changes(seed=args.seed)
+    from lb_consensus.core.sim import simulate
 
-        ticks = args.ticks or scenario.ticks
-        progress = args.progress
-        if progress is None:
-            progress = sys.stderr.isatty() and (
-                scenario.n * ticks * args.replicas > LONG_RUN
-                or scenario.arrivals.count > 10**5)
-        result = simulate(scenario, mode=args.mode, replicas=args.replicas, ticks=ticks,
-                          redistribution=not args.no_redistribution,
-                          record_every=args.record_every, progress=progress,
-                          workers=args.workers)
-        out = Path(args.out) if args.out else Path('runs') / 'sim' / scenario.name
-        result.save(out)
-    except ScenarioError as err:
-        print(f'lb-sim: {err}', file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f'lb-sim: {err}', file=sys.stderr)
-        return 2
+    ticks = args.ticks or scenario.ticks
+    progress = args.progress
+    if progress is None:
+        progress = sys.stderr.isatty() and (
+            scenario.n * ticks * args.replicas > LONG_RUN
+            or scenario.arrivals.count > 10**5)
+    result = simulate(scenario, mode=args.mode, replicas=args.replicas, ticks=ticks,
+                      redistribution=not args.no_redistribution,
+                      record_every=args.record_every, progress=progress,
+                      workers=args.workers)
+    out = Path(args.out) if args.out else Path('runs') / 'sim' / scenario.name
+    result.save(out)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary, indent=2))

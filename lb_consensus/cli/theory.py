@@ -17,7 +17,8 @@ import math
 import sys
 from typing import Any, Callable, Sequence
 
-from lb_consensus.core.scenario import ScenarioError, load_scenario
+from lb_consensus.cli.errors import command, UsageError
+from lb_consensus.core.scenario import load_scenario
 from lb_consensus.core.theory import PAPER_SIX_NODE, VARIANTS, analyse
 
 __all__ = ['main', 'format_table']
@@ -33,11 +34,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line on stderr and exit 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise _UsageError(message)
-
-
-class _UsageError(Exception):
-    pass
+        raise UsageError(message)
 
 
 def _positive(text: str) -> float:
@@ -198,19 +195,13 @@ def _eigen_table(result: dict, names: list[str]) -> list[str]:
     return lines
 
 
+@command(PROG)
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point; returns the exit status (0 ok, 2 bad input)."""
-    try:
-        args = _parser().parse_args(argv)
-        scenario = load_scenario(args.config)
-        variants = VARIANTS if args.variant == 'both' else (args.variant,)
-        result = analyse(scenario, eps=tuple(args.eps), variants=variants)
-    except (_UsageError, ScenarioError) as err:
-        print(f'{PROG}: {err}', file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f'{PROG}: {err}', file=sys.stderr)
-        return 2
+    args = _parser().parse_args(argv)
+    scenario = load_scenario(args.config)
+    variants = VARIANTS if args.variant == 'both' else (args.variant,)
+    result = analyse(scenario, eps=tuple(args.eps), variants=variants)
     text = json.dumps(result, indent=1, allow_nan=False) if args.json else format_table(result)
     try:
         print(text)

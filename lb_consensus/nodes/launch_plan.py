@@ -1,4 +1,7 @@
-"""The processes of a run and their command lines: what lb-launch (and lb-faults, lb-demo-exchange) start.
+"""The processes of a run and their command lines.
+
+What lb-launch starts, and what lb-faults and lb-demo-exchange start through it (and a ROS
+launch file would): the executables, one command line per process.
 """
 
 from __future__ import annotations

@@ -76,6 +76,28 @@ class LoadAgent(Node):
         kwargs.setdefault('node_name', 'load_agent')
         super().__init__(**kwargs)
         self.shared = shared
+        path, mode, retry, redistribution, journal_dir = self._read_parameters()
+        cfg = self._make_core(path, mode, retry, redistribution)
+        self._open_journal(journal_dir)
+        self.tick = 0
+        self.done = False
+        self.clock: RunClock | None = None
+        self.received: dict[int, int] = {j: 0 for j in cfg.in_links}
+        # a bounded sample per link (the newest LATENCY_SAMPLES) for the summary
+        self.latency_ms: dict[int, deque] = {}
+        self._last_heard: dict[int, LoadStamped] = {}
+        self._make_endpoints(cfg)
+        self._created_ns = time.monotonic_ns()
+        self._timer = None
+        if not shared:
+            self.create_subscription(TopologyUpdate, topics.TOPOLOGY_TOPIC, self._on_topology,
+                                     CONTROL_QOS)
+            self.create_subscription(RunControl, topics.CONTROL_TOPIC, self.on_control,
+                                     RUN_CONTROL_QOS)
+            self._timer = self.create_timer(self._poll_period(), self.on_timer)
+
+    def _read_parameters(self) -> tuple[str, str, int, bool, str]:
+        """The start-up parameters (each checked once); returns those the core is built from."""
         self.agent_id = self._param('agent_id', 0, 'this agent\'s id', int, minimum=0)
         path = self._param('scenario', '', 'scenario YAML file (empty: the parameters below)',
                            str)
@@ -108,6 +130,10 @@ class LoadAgent(Node):
                 raise ParameterError(f'parameter {name}: {value!r} is not in [0, 1)')
         self._fault_rng = np.random.default_rng([self.agent_id, 4242])
         self.faults = {'dropped': 0, 'duplicated': 0}
+        return path, mode, retry, redistribution, journal_dir
+
+    def _make_core(self, path: str, mode: str, retry: int, redistribution: bool) -> AgentConfig:
+        """The scenario (a file, or the one-agent parameters) and the AgentCore it gives."""
         try:
             if path:
                 self.scenario = load_scenario(path)
@@ -124,8 +150,12 @@ class LoadAgent(Node):
                               if cfg.mode == 'jobs' else (),
                               initial_queue=self.scenario.agents.initial_queue[self.agent_id])
         self._all_links_open = not path  # a parameter-only agent hears its neighbours always
+        return cfg
+
+    def _open_journal(self, journal_dir: str) -> None:
+        """The durable journal (with ``journal_dir``), and the state it restores."""
         # durability: with a journal, acknowledgements and everything a tick produced leave
-        # only after the tick's snapshot is committed (see lb_consensus/journal.py)
+        # only after the tick's snapshot is committed (see lb_consensus/core/journal.py)
         self.journal = None
         self.restored_tick: int | None = None
         self._held: list[tuple[Any, Any]] = []  # (publisher, message) waiting for a commit
@@ -146,14 +176,8 @@ class LoadAgent(Node):
                     f'{len(self.core.queue)} jobs queued, {self.core.pending_count} transfers '
                     'pending')
 
-        self.tick = 0
-        self.done = False
-        self.clock: RunClock | None = None
-        self.received: dict[int, int] = {j: 0 for j in cfg.in_links}
-        # a bounded sample per link (the newest LATENCY_SAMPLES) for the summary
-        self.latency_ms: dict[int, deque] = {}
-        self._last_heard: dict[int, LoadStamped] = {}
-
+    def _make_endpoints(self, cfg: AgentConfig) -> None:
+        """The publishers and subscriptions this run uses (discovery grows with their number)."""
         i = self.agent_id
         self._pub_load = self.create_publisher(LoadStamped, topics.load_topic(i), LOAD_QOS)
         self._pub_delay = self.create_publisher(LinkDelay, topics.delay_topic(i), LOAD_QOS)
@@ -194,14 +218,6 @@ class LoadAgent(Node):
                 self._publisher(TransferAck, topics.transfer_ack_topic(j))
             for j in cfg.in_links:
                 self._publisher(TransferRequest, topics.request_topic(j))
-        self._created_ns = time.monotonic_ns()
-        self._timer = None
-        if not shared:
-            self.create_subscription(TopologyUpdate, topics.TOPOLOGY_TOPIC, self._on_topology,
-                                     CONTROL_QOS)
-            self.create_subscription(RunControl, topics.CONTROL_TOPIC, self.on_control,
-                                     RUN_CONTROL_QOS)
-            self._timer = self.create_timer(self._poll_period(), self.on_timer)
 
     # -- parameters -------------------------------------------------------------------------
 
