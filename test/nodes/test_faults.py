@@ -18,11 +18,14 @@ from lb_consensus import faults
 pytestmark = pytest.mark.ros
 
 CONFIG = REPO / 'config' / 'faults_six_node.yaml'
-SHORT = dict(duration=16.0, fault_at=60, fault_ticks=50, eps=8.0)
+# 200 ticks, the fault at tick 60: measured here, the jobs-mode network is back in
+# eps-consensus 5-40 ticks after a restart or a heal (slower than the averaged model's ~12),
+# and a restarted process of three agents takes ~30 ticks to come back, so >= 100 ticks remain
+SHORT = dict(duration=20.0, fault_at=60, fault_ticks=50, eps=8.0)
 
 
-def _run(case: str, tmp_path, ros_env) -> dict:
-    r = faults.run_case(case, tmp_path, config=CONFIG, env=ros_env, **SHORT)
+def _run(case: str, tmp_path, ros_env, **changes) -> dict:
+    r = faults.run_case(case, tmp_path, config=CONFIG, env=ros_env, **{**SHORT, **changes})
     assert 'skipped' not in r, r
     assert r['lost'] == 0 and r['duplicated'] == 0, r['problems']
     assert r['bag_complete'] and r['ledger_balanced'], r['problems']
@@ -59,7 +62,9 @@ def test_a_process_of_three_agents_killed_and_restarted(tmp_path, ros_env):
 @pytest.mark.skipif(faults.netns_available() is not None,
                     reason=f'partition needs network namespaces: {faults.netns_available()}')
 def test_partition_each_side_balances_and_the_whole_heals(tmp_path, ros_env):
-    r = _run('partition', tmp_path, ros_env)
+    # the two sides drift apart for 50 ticks: 130 ticks after the heal (measured: back in
+    # 13-30 ticks, once never within the 46 ticks a 16 s run left)
+    r = _run('partition', tmp_path, ros_env, duration=24.0)
     part = r['partition']
     # cut off, host 0 takes in more work than it serves and host 1 less: the whole network
     # drifts apart while each side stays balanced within itself (host 0 less tightly: its
