@@ -68,7 +68,7 @@ STRESS_N ?= 1
 STRESS_BUSY ?= $(shell nproc)
 STRESS_TESTS ?=
 test-stress: setup
-	scripts/test_stress.sh -n $(STRESS_N) -b $(STRESS_BUSY) $(STRESS_TESTS)
+	scripts/test_stress.sh -n $(STRESS_N) -b $(STRESS_BUSY) -- $(STRESS_TESTS)
 
 # The main job: the six-node scenario over DDS (jobs moved between agent processes),
 # recorded, then analysed against the theory. Output: runs/demo/ (report.html, report.md).

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Run the tests (or a chosen subset) N times in a row with every core kept busy.
 #
-#   scripts/test_stress.sh [-n N] [-b BUSY] [-o DIR] [PYTEST_ARGS...]
+#   scripts/test_stress.sh [-n N] [-b BUSY] [-o DIR] [--] [PYTEST_ARGS...]
 #
 # -n N     repetitions (default 1); each gets a ROS_DOMAIN_ID of its own
 # -b BUSY  busy loops beside the tests (default: one per core, nice 0)
 # -o DIR   where each repetition's pytest log goes (default runs/stress)
-# PYTEST_ARGS: what pytest runs (default: the whole suite, as make test does)
+# PYTEST_ARGS: what pytest runs (default: the whole suite, as make test does); put -- before
+#          them when they start with a dash (-- -k ledger, -- --durations=20)
 #
 # One line per repetition (passed / failed, seconds, pytest's summary), then a total;
 # exit 1 if any repetition failed. The busy loops are stopped by their process ids on any
@@ -22,7 +23,7 @@ while getopts 'n:b:o:h' opt; do
         n) n=$OPTARG ;;
         b) busy=$OPTARG ;;
         o) out=$OPTARG ;;
-        *) sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 2 ;;
+        *) sed -n '2,14p' "$0" | sed 's/^# \{0,1\}//'; exit 2 ;;
     esac
 done
 shift $((OPTIND - 1))

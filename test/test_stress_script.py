@@ -28,7 +28,7 @@ def alive(pid: int) -> bool:
 
 
 def test_repetitions_pass_and_the_busy_loops_are_gone(tmp_path):
-    proc = stress(tmp_path, '-n', '2', '-b', '2', QUICK)
+    proc = stress(tmp_path, '-n', '2', '-b', '2', '--', '-p', 'no:cacheprovider', QUICK)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     pids = [int(p) for p in re.search(r'\(pids ([\d ]+)\)', proc.stdout).group(1).split()]
     assert len(pids) == 2 and not any(alive(p) for p in pids)
