@@ -28,12 +28,8 @@ __all__ = ['main', 'default_out']
 PROG = 'lb-analyze'
 
 
-class _Parser(Parser):
-    pass
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description='Analyse a recorded lb_consensus run (a rosbag2 bag).')
+    p = Parser(prog=PROG, description='Analyse a recorded lb_consensus run (a rosbag2 bag).')
     p.add_argument('bag', nargs='?', type=Path, help='the bag directory')
     p.add_argument('--out', type=Path, help='output directory (default: next to the bag)')
     p.add_argument('--eps', type=float, nargs='+', default=[0.1, 1.0],

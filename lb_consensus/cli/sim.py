@@ -21,19 +21,12 @@ import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 import sys  # noqa: E402
 
-from lb_consensus.cli.errors import command, UsageError  # noqa: E402
+from lb_consensus.cli.errors import command, Parser  # noqa: E402
 from lb_consensus.core.scenario import MODES, load_scenario  # noqa: E402
 
 __all__ = ['main']
 
 LONG_RUN = 5e7  # agent-ticks above which the progress bar is on by default (on a terminal)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that raises instead of printing usage and exiting."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(message)
 
 
 def _int_at_least(low: int):
@@ -54,8 +47,8 @@ _positive = _int_at_least(1)
 _seed = _int_at_least(0)
 
 
-def _parser() -> _Parser:
-    p = _Parser(prog='lb-sim', description='Simulate the local voting protocol on a '
+def _parser() -> Parser:
+    p = Parser(prog='lb-sim', description='Simulate the local voting protocol on a '
                 'scenario (fluid paper mode or whole jobs).')
     p.add_argument('config', help='scenario YAML file')
     p.add_argument('--mode', choices=MODES, help="'paper' (fluid, Nat_12) or 'jobs' "

@@ -17,7 +17,7 @@ import math
 import sys
 from typing import Any, Callable, Sequence
 
-from lb_consensus.cli.errors import command, UsageError
+from lb_consensus.cli.errors import command, Parser
 from lb_consensus.core.scenario import load_scenario
 from lb_consensus.core.theory import PAPER_SIX_NODE, VARIANTS, analyse
 
@@ -30,13 +30,6 @@ EIGEN_ROWS = 12  # eigenvalues shown in the table (closest to the imaginary axis
 STAR = {'printed': 'mean_x0', 'protocol': 'lemma'}
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr and exit 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(message)
-
-
 def _positive(text: str) -> float:
     try:
         value = float(text)
@@ -47,8 +40,8 @@ def _positive(text: str) -> float:
     return value
 
 
-def _parser() -> _Parser:
-    parser = _Parser(prog=PROG, description='Averaged-model analysis of a scenario '
+def _parser() -> Parser:
+    parser = Parser(prog=PROG, description='Averaged-model analysis of a scenario '
                      '(eigenvalues, lambda2, x*, T(eps), step condition, A3).')
     parser.add_argument('config', help='scenario YAML file')
     parser.add_argument('--json', action='store_true', help='print the analysis as JSON')

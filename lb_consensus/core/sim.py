@@ -51,8 +51,7 @@ import numpy as np
 
 from lb_consensus.core import protocol
 from lb_consensus.core.scenario import MODES, Scenario, ScenarioError
-from lb_consensus.core.workload import (ARRIVAL_STREAM, generate_jobs, initial_jobs,  # noqa: F401
-                                        INITIAL_JOB_STREAM, Jobs)
+from lb_consensus.core.workload import generate_jobs, initial_jobs, Jobs
 
 __all__ = [
     'SimResult', 'reference_fluid', 'simulate', 'NOISE_SAMPLING',

@@ -19,8 +19,6 @@ ARRIVAL_STREAM = 1  # scenario.rng stream of the arrivals (shared by modes and r
 INITIAL_JOB_STREAM = 2  # stream that splits initial queues into jobs (jobs mode)
 
 
-# -- jobs -------------------------------------------
-
 @dataclass(frozen=True)
 class Jobs:
     """A set of jobs sorted by arrival tick: ids 0..J-1 in that order."""

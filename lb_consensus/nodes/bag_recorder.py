@@ -63,6 +63,20 @@ def _qos_to_bag(profile: QoSProfile):
                     lease_ns=ns(profile.liveliness_lease_duration))
 
 
+def _take_queued(sub, topic: str, write, limit: int | None) -> int:
+    """Write what is queued on a raw subscription of ``topic`` (at most ``limit`` messages;
+    None: all). ``topic`` is passed in: ``sub.topic_name`` asks rcl each time (hot path)."""
+    taken = 0
+    while limit is None or taken < limit:
+        with sub.handle:
+            got = sub.handle.take_message(sub.msg_type, True)
+        if got is None:
+            break
+        write(topic, got[0], got[1].get('received_timestamp') or time.time_ns())
+        taken += 1
+    return taken
+
+
 class BagRecorder(Node):
     """Subscribes to every lb topic it discovers and writes the raw messages into one bag."""
 
@@ -188,13 +202,7 @@ class BagRecorder(Node):
             # The executor takes one message per ready subscription per wait: a topic busier
             # than the wait rate (lb/arrival_ack under load) would fall behind until its
             # reader queue overflows. Take what else is queued on this topic now.
-            handle = sub[0].handle
-            for _ in range(DRAIN_BATCH):
-                with handle:
-                    got = handle.take_message(msg_class, True)
-                if got is None:
-                    break
-                write(topic, got[0], got[1].get('received_timestamp') or time.time_ns())
+            _take_queued(sub[0], topic, write, DRAIN_BATCH)
             self._last_message_ns = time.monotonic_ns()
 
         sub.append(self.create_subscription(msg_class, topic, on_message, qos, raw=True))
@@ -222,25 +230,15 @@ class BagRecorder(Node):
         if not self._closed:
             self.writer.flush()
 
-    def _drain(self) -> int:
+    def _drain(self) -> None:
         """Record what the subscriptions hold but no callback has taken yet (at close)."""
-        taken = 0
         for sub in list(self.subscriptions):
-            topic = sub.topic_name
-            if not sub.raw or not self.writer.has_topic(topic):
+            if not sub.raw or not self.writer.has_topic(sub.topic_name):
                 continue
             try:
-                while True:
-                    with sub.handle:
-                        got = sub.handle.take_message(sub.msg_type, True)
-                    if got is None:
-                        break
-                    self.writer.write(topic, got[0], got[1].get('received_timestamp')
-                                      or time.time_ns())
-                    taken += 1
+                _take_queued(sub, sub.topic_name, self.writer.write, None)
             except Exception:  # noqa: BLE001 - the context is gone (Ctrl-C): nothing to take
                 continue
-        return taken
 
     def close(self) -> dict[str, int]:
         """Close the bag (summary, footer, metadata.yaml) and print where it is; idempotent.
