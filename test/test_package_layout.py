@@ -196,3 +196,19 @@ def test_every_subpackage_says_what_it_exports():
         assert init.is_file() and init.read_text().startswith('"""'), init
     analysis = (REPO / 'lb_consensus' / 'analysis' / '__init__.py').read_text()
     assert '__all__' in analysis
+
+
+def test_the_tests_mirror_the_tree():
+    """test/<layer>/ per subpackage; the core's and the analysis' tests never import rclpy."""
+    layers = {p.name for p in (REPO / 'lb_consensus').iterdir() if (p / '__init__.py').is_file()}
+    assert layers <= {p.name for p in (REPO / 'test').iterdir() if p.is_dir()}, layers
+    import ast
+
+    for layer in ('core', 'analysis'):
+        for path in (REPO / 'test' / layer).glob('test_*.py'):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                         [node.module or ''] if isinstance(node, ast.ImportFrom) else [])
+                assert not any(_ros(n) for n in names), f'{path.name} imports {names}'
+    names = [p.name for p in (REPO / 'test').rglob('test_*.py')]
+    assert len(names) == len(set(names)), 'test file names must be unique (rootdir imports)'

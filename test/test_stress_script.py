@@ -10,7 +10,7 @@ import sys
 from conftest import REPO
 
 SCRIPT = REPO / 'scripts' / 'test_stress.sh'
-QUICK = 'test/test_protocol.py::test_weight_rules'
+QUICK = 'test/core/test_protocol.py::test_weight_rules'
 
 
 def stress(tmp_path, *args: str) -> subprocess.CompletedProcess:

@@ -17,7 +17,7 @@ from lb_consensus.core import protocol, theory
 from lb_consensus.core.scenario import ScenarioError, load_scenario, parse_scenario
 from lb_consensus.cli.theory import main
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 SIX = REPO / 'config' / 'six_node.yaml'
 P6 = [2.0, 0.75, 1.2, 1.7, 3.5, 2.1]
 Q6 = [5000, 3500, 2300, 3150, 7400, 1100]
