@@ -42,8 +42,8 @@ __all__ = ['main']
 
 DISCOVERY_MARGIN_S = 0.5  # tick 0 this long after everyone is discovered
 # after the last tick, how long agents get to leave before they count as failed: their grace
-# period (3 ticks + 0.5 s), the flush of their publishers (5 s) and the exit watchdog (10 s),
-# with room for a busy machine
+# period (3 ticks + 0.5 s), the flush of their publishers (5 s) and the exit watchdog (10 s;
+# its faulthandler backstop 15 s, nodes/common.py), with room for a busy machine
 EXIT_MARGIN_S = 30.0
 
 
@@ -362,7 +362,7 @@ def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs) -> tupl
     from lb_consensus.nodes import topics
     from lb_consensus.nodes.common import stamp_to_ns
 
-    got = []
+    got: list[Any] = []  # the RunControl messages
     sub = node.create_subscription(kind, topics.CONTROL_TOPIC, got.append, qos)
     deadline = time.monotonic() + timeout + 60.0
     try:

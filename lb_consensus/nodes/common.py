@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import faulthandler
 import math
 import os
 import sys
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Sequence, TypeVar
 
 from builtin_interfaces.msg import Time
 import rclpy
@@ -19,6 +20,17 @@ __all__ = ['ParameterError', 'declare', 'declare_scenario', 'stamp_to_ns', 'ns_t
            'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
 
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long the reliable readers get to acknowledge the rest
+WATCHDOG_S = FLUSH_TIMEOUT_S + 5.0  # at exit, how long shutting down may take in all
+# The exit watchdog's C-level backstop fires this long after the watchdog's deadline. It is
+# faulthandler's own thread, which needs no GIL: a hang in C that holds the GIL (Fast DDS
+# shutting down) keeps the watchdog's Python thread from running, not it. It dumps every
+# thread's stack to stderr (the node's log) and leaves with faulthandler's fixed _exit(1):
+# exit code 1 after a "Timeout (0:00:15)!" block of stacks is a hung shutdown, as against
+# 0 (done, or left by the watchdog) and 2 (a bad parameter).
+BACKSTOP_AFTER_S = 5.0
+BACKSTOP_EXIT_CODE = 1  # faulthandler.dump_traceback_later(exit=True) always uses 1
+
+NodeT = TypeVar('NodeT', bound=Node)
 
 
 class ParameterError(ValueError):
@@ -129,7 +141,7 @@ class RunClock:
         return range(first, k + 1)
 
 
-def flush_publishers(nodes, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+def flush_publishers(nodes: Sequence[Node], timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
     """Wait until every reliable reader acknowledged what the nodes' publishers sent.
 
     Called before a node is destroyed: a recorder (or an agent) that fell behind under load
@@ -151,26 +163,47 @@ def flush_publishers(nodes, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
     return ok
 
 
-def exit_watchdog(name: str, seconds: float = FLUSH_TIMEOUT_S + 5.0) -> threading.Timer:
+class _Watchdog(threading.Timer):
+    """The exit watchdog's timer; cancelling it cancels its faulthandler backstop too."""
+
+    def cancel(self) -> None:
+        faulthandler.cancel_dump_traceback_later()
+        super().cancel()
+
+
+def _arm_backstop(seconds: float) -> bool:
+    """Dump the stacks to stderr and _exit(1) in ``seconds`` (see BACKSTOP_AFTER_S)."""
+    try:
+        faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
+    except (AttributeError, ValueError, OSError):  # stderr without a file descriptor
+        return False
+    return True
+
+
+def exit_watchdog(name: str, seconds: float = WATCHDOG_S,
+                  backstop_after: float = BACKSTOP_AFTER_S) -> threading.Timer:
     """Leave the process (exit code 0) if shutting down takes longer than ``seconds``.
 
     Everything that matters is done before: the journal commits at every tick, the summary
     is printed. Measured once: a Fast DDS writer whose reader was SIGKILLed (the job source)
-    kept an agent from exiting for more than 15 s after its last tick.
+    kept an agent from exiting for more than 15 s after its last tick. If even the watchdog
+    cannot run (the GIL held by a hang in C), faulthandler dumps the stacks and leaves with
+    exit code 1 ``backstop_after`` seconds later (BACKSTOP_AFTER_S). ``cancel()`` stops both.
     """
     def leave() -> None:
         print(f'{name}: shutting down took more than {seconds:.0f} s; leaving', file=sys.stderr,
               flush=True)
         os._exit(0)
-    timer = threading.Timer(seconds, leave)
+    _arm_backstop(seconds + backstop_after)
+    timer = _Watchdog(seconds, leave)
     timer.daemon = True
     timer.start()
     return timer
 
 
-def shut_down(name: str, nodes: list[Node]) -> None:
+def shut_down(name: str, nodes: Sequence[Node]) -> None:
     """The end of a node process: flush the publishers, destroy the nodes, shut rclpy down,
-    under the exit watchdog."""
+    under the exit watchdog (and its faulthandler backstop)."""
     watchdog = exit_watchdog(name)
     flush_publishers(nodes)
     for node in nodes:
@@ -179,18 +212,20 @@ def shut_down(name: str, nodes: list[Node]) -> None:
     watchdog.cancel()
 
 
-def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], bool] = None,
-             grace_s: Callable[[Node], float] = lambda node: 0.0,
-             at_exit: Callable[[Node], Any] = None, args=None) -> int:
+def run_node(name: str, build: Callable[[], NodeT], *,
+             done: Callable[[NodeT], bool] | None = None,
+             grace_s: Callable[[NodeT], float] = lambda node: 0.0,
+             at_exit: Callable[[NodeT], Any] | None = None,
+             args: list[str] | None = None) -> int:
     """The Jazzy main(): init, build, spin until done (or Ctrl-C), grace period, shut down.
 
     A ParameterError while building is one line on stderr and exit code 2.
     """
     rclpy.init(args=args)
-    node = None
+    node: NodeT | None = None
     try:
         node = build()
-        while rclpy.ok() and not (done and done(node)):
+        while rclpy.ok() and not (done is not None and done(node)):
             rclpy.spin_once(node, timeout_sec=0.05)
         end = time.monotonic() + grace_s(node)
         while rclpy.ok() and time.monotonic() < end:
@@ -202,6 +237,6 @@ def run_node(name: str, build: Callable[[], Node], *, done: Callable[[Node], boo
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     finally:
-        if node is not None and at_exit:
+        if node is not None and at_exit is not None:
             at_exit(node)
         shut_down(name, [node] if node is not None else [])
