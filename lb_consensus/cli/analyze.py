@@ -19,7 +19,7 @@ import math
 import os
 from pathlib import Path
 import sys
-from typing import Any
+from typing import Any, Sequence
 
 from lb_consensus.cli.errors import command, Parser, UsageError
 
@@ -47,8 +47,9 @@ def default_out(bag: Path, suffix: str = 'analysis') -> Path:
     parent = bag.resolve().parent
     if os.access(parent, os.W_OK):
         return parent / f'{bag.resolve().name}_{suffix}'
-    return Path('runs') / 'analysis' / f'{bag.resolve().name}' + ('' if suffix == 'analysis'
-                                                                   else f'_{suffix}')
+    # (the name and its suffix joined first: `/` binds tighter than `+`)
+    name = bag.resolve().name + ('' if suffix == 'analysis' else f'_{suffix}')
+    return Path('runs') / 'analysis' / name
 
 
 def _analyse(bag: Path, eps: tuple[float, ...]) -> dict[str, Any]:
@@ -59,7 +60,7 @@ def _analyse(bag: Path, eps: tuple[float, ...]) -> dict[str, Any]:
     return analysis.analyse_run(run, eps)
 
 
-def _print_table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> None:
+def _print_table(rows: Sequence[tuple[str, ...]], head: tuple[str, ...]) -> None:
     widths = [max(len(str(r[k])) for r in [head, *rows]) for k in range(len(head))]
     widths = [min(w, 60) for w in widths]
     for k, r in enumerate([head, *rows]):

@@ -205,7 +205,10 @@ class BagRecorder(Node):
             _take_queued(sub[0], topic, write, DRAIN_BATCH)
             self._last_message_ns = time.monotonic_ns()
 
-        sub.append(self.create_subscription(msg_class, topic, on_message, qos, raw=True))
+        # rclpy passes the MessageInfo to a callback that takes two arguments (Subscription
+        # inspects its signature); its annotation only names the one-argument form
+        sub.append(self.create_subscription(msg_class, topic, on_message,  # type: ignore[arg-type]
+                                            qos, raw=True))
         self.get_logger().info(f'recording {topic} [{msgtype}]')
         return ''
 

@@ -25,6 +25,7 @@ from typing import Any
 from lb_consensus_msgs.msg import ArrivalAck, Job, JobArrivals, RunControl
 import numpy as np
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 
 from lb_consensus.core import workload
 from lb_consensus.nodes import topics
@@ -59,7 +60,7 @@ class JobSource(Node):
         self.stats = dict.fromkeys(('batches', 'jobs', 'retries', 'acked', 'duplicate_acks',
                                     'restored_pending', 'late_ticks'), 0)
         self.done = False
-        self._pubs = {}
+        self._pubs: dict[int, Publisher] = {}
         self._bounds = np.searchsorted(self.jobs.ticks, np.arange(
             int(self.jobs.ticks[-1]) + 2 if self.jobs.count else 1), side='left')
         self.journal: Journal | None = None
@@ -115,7 +116,7 @@ class JobSource(Node):
         msg.header.stamp = stamp
         return msg
 
-    def _publisher(self, agent: int):
+    def _publisher(self, agent: int) -> Publisher:
         pub = self._pubs.get(agent)
         if pub is None:
             pub = self._pubs[agent] = self.create_publisher(
@@ -159,6 +160,8 @@ class JobSource(Node):
         return out
 
     def _on_timer(self) -> None:
+        if self.clock is None:  # not reached: the timer starts with the clock
+            return
         due = self.clock.due(self.get_clock().now().nanoseconds)
         if len(due) > 1 and self.restored_tick is not None:
             self.stats['late_ticks'] += len(due) - 1

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections import deque
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -147,7 +148,7 @@ class LoadAgent(Node):
             raise ParameterError(str(err)) from None
         self.mode = cfg.mode
         self.core = AgentCore(cfg, initial_jobs=initial_records(self.scenario, self.agent_id)
-                              if cfg.mode == 'jobs' else (),
+                              if cfg.mode == 'jobs' else [],
                               initial_queue=self.scenario.agents.initial_queue[self.agent_id])
         self._all_links_open = not path  # a parameter-only agent hears its neighbours always
         return cfg
@@ -264,8 +265,7 @@ class LoadAgent(Node):
     def _subscribe_load(self, j: int) -> None:
         if j not in self._load_subs:
             self._load_subs[j] = self.create_subscription(
-                LoadStamped, topics.load_topic(j), lambda msg, j=j: self._on_load(j, msg),
-                LOAD_QOS)
+                LoadStamped, topics.load_topic(j), functools.partial(self._on_load, j), LOAD_QOS)
 
     def _publisher(self, kind: type, topic: str):
         key = (kind, topic)

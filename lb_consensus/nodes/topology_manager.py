@@ -14,6 +14,7 @@ from typing import Any
 
 from lb_consensus_msgs.msg import RunControl, TopologyUpdate
 from rclpy.node import Node
+from rclpy.timer import Timer
 
 from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, RunClock, \
     run_node
@@ -43,7 +44,7 @@ class TopologyManager(Node):
         self._pub = self.create_publisher(TopologyUpdate, topics.TOPOLOGY_TOPIC, CONTROL_QOS)
         self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
                                  RUN_CONTROL_QOS)
-        self._timer = None
+        self._timer: Timer | None = None
 
     def _on_control(self, msg: RunControl) -> None:
         if self.clock is not None:
@@ -53,6 +54,8 @@ class TopologyManager(Node):
         self._timer = self.create_timer(self.clock.poll_period, self._on_timer)
 
     def _on_timer(self) -> None:
+        if self.clock is None:  # not reached: the timer starts with the clock
+            return
         for t in self.clock.due(self.get_clock().now().nanoseconds):
             if self.ticks and t >= self.ticks:
                 self.done = True
