@@ -15,7 +15,7 @@ import argparse
 import json
 import math
 import sys
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from lb_consensus.cli.errors import command, Parser
 from lb_consensus.core.scenario import load_scenario
@@ -71,67 +71,28 @@ def _complex(pair: list[float] | None) -> str:
     return f'{re:.4f}{"+" if im > 0 else "-"}{abs(im):.4f}i'
 
 
-def _times(report: dict, eps: float, star: str) -> dict:
+def _times(report: Mapping[str, Any], eps: float, star: str) -> Mapping[str, Any]:
     for entry in report['T']:
         if entry['eps'] == eps and entry['x_star'] == star:
             return entry
     return {}
 
 
-def format_table(result: dict) -> str:
+# a row of the table: its label, the paper's value, and the cell of each variant
+Cell = Callable[[Mapping[str, Any], str], str]  # (the variant's report, its name) -> text
+Row = tuple[str, str, Cell]
+
+
+def format_table(result: Mapping[str, Any]) -> str:
     """The readable table: paper | printed variant | protocol variant."""
     variants = result['variants']
     names = [v for v in VARIANTS if v in variants]
-    head = [f'{PROG}: {result["scenario"]}: n = {result["n"]}, max delay '
-            f'{result["max_delay"]} (p_k = {result["delay_probabilities"]}), weights '
-            f'{result["weights"]}, mode {result["mode"]}, step {result["step"]["kind"]} '
-            f'alpha_0 = {result["step"]["max_alpha"]:g}']
     six = result['scenario'].startswith('six_node')
     cols = ['paper (six-node)' if six else 'paper (six-node, ref.)'] + \
         [f'computed {v}' for v in names]
-    rows: list[tuple[str, list[str]]] = []
-
-    def add(label: str, paper: str, per_variant: Callable[[dict, str], str]) -> None:
-        rows.append((label, [paper] + [per_variant(variants[v], v) for v in names]))
-
-    add('generator', 'R (Nat_14)', lambda r, v: r['generator'].split(':')[0].split(' (')[0])
-    add('|Re lambda2| (extended K)', _num(PAPER_SIX_NODE['abs_re_lambda2']),
-        lambda r, v: _num(r['abs_re_lambda2']))
-    add('lambda2', '-0.7737+0.9522i', lambda r, v: _complex(r['lambda2']))
-    add('lambda2, delays averaged out', '-',
-        lambda r, v: _complex(r['collapsed']['lambda2']))
-    add('discrete radius (non-consensus)', '-',
-        lambda r, v: _num(r['discrete']['spectral_radius']))
-    add('x* mean(x0)', '-', lambda r, v: _num(r['x_star']['mean_x0'], 2))
-    add('x* Lemma (left eigenvector)', '-', lambda r, v: _num(r['x_star']['lemma'], 2))
-    add('x* sum q0 / sum p', '-', lambda r, v: _num(r['x_star']['work_conserving'], 2))
-    add('limit is a consensus', '-', lambda r, v: _num(r['x_star']['limit_is_consensus']))
-    add('limit (discrete, no service)', '-', lambda r, v: _limit(r['x_star']['limit']))
-    for eps in result['eps']:
-        paper_t = PAPER_SIX_NODE['T'].get(eps)
-        add(f'T({eps:g}) tau [x* used]', _num(paper_t) + (' [mean_x0]' if paper_t else ''),
-            lambda r, v, e=eps: _t(_times(r, e, STAR[v]), 'T', STAR[v]))
-        add(f'T({eps:g}) ticks (first tick)', '-',
-            lambda r, v, e=eps: _ticks(_times(r, e, STAR[v]), 'T'))
-        add(f'T33-1: T({eps:g}/4) tau', '-',
-            lambda r, v, e=eps: _t(_times(r, e, STAR[v]), 'T33', STAR[v]))
-        add(f'T33-1: T({eps:g}/4) ticks', '-',
-            lambda r, v, e=eps: _ticks(_times(r, e, STAR[v]), 'T33'))
-    add('step: alpha < 1/d_max(A_max)', '-', lambda r, v: _step(r['step_condition'], ''))
-    add('step: alpha < 1/max|G_ii|', '-',
-        lambda r, v: _step(r['step_condition'], 'generator_'))
-    a3 = result['a3']
-    a3_text = (f'yes (root {a3["root"]})' if a3['holds'] else
-               f'no ({a3["source_components"]} source components, '
-               f'{a3["links_without_entry"]} links without entry)')
-    add('A3 (spanning tree, entries)', '-', lambda r, v: a3_text)
-
-    width0 = max(len(label) for label, _ in rows) + 2
-    widths = [max(len(c), *(len(vals[k]) for _, vals in rows)) + 2 for k, c in enumerate(cols)]
-    lines = head + ['', ' ' * width0 + ''.join(c.ljust(w) for c, w in zip(cols, widths))]
-    for label, vals in rows:
-        lines.append(label.ljust(width0) + ''.join(v.ljust(w) for v, w in zip(vals, widths)))
-    lines.append('')
+    rows = [(label, [paper] + [cell(variants[v], v) for v in names])
+            for label, paper, cell in _rows(result)]
+    lines = [_head(result), ''] + _aligned(cols, rows) + ['']
     lines += _eigen_table(result, names)
     for v in names:
         if variants[v]['note']:
@@ -144,6 +105,70 @@ def format_table(result: dict) -> str:
     return '\n'.join(line.rstrip() for line in lines)
 
 
+def _head(result: Mapping[str, Any]) -> str:
+    """The first line: the scenario, its delays, weights, mode and step size."""
+    return (f'{PROG}: {result["scenario"]}: n = {result["n"]}, max delay '
+            f'{result["max_delay"]} (p_k = {result["delay_probabilities"]}), weights '
+            f'{result["weights"]}, mode {result["mode"]}, step {result["step"]["kind"]} '
+            f'alpha_0 = {result["step"]["max_alpha"]:g}')
+
+
+def _rows(result: Mapping[str, Any]) -> list[Row]:
+    """Every row of the table, in order: spectrum and x*, T(eps) per eps, step, A3."""
+    rows: list[Row] = [
+        ('generator', 'R (Nat_14)', lambda r, v: r['generator'].split(':')[0].split(' (')[0]),
+        ('|Re lambda2| (extended K)', _num(PAPER_SIX_NODE['abs_re_lambda2']),
+         lambda r, v: _num(r['abs_re_lambda2'])),
+        ('lambda2', '-0.7737+0.9522i', lambda r, v: _complex(r['lambda2'])),
+        ('lambda2, delays averaged out', '-',
+         lambda r, v: _complex(r['collapsed']['lambda2'])),
+        ('discrete radius (non-consensus)', '-',
+         lambda r, v: _num(r['discrete']['spectral_radius'])),
+        ('x* mean(x0)', '-', lambda r, v: _num(r['x_star']['mean_x0'], 2)),
+        ('x* Lemma (left eigenvector)', '-', lambda r, v: _num(r['x_star']['lemma'], 2)),
+        ('x* sum q0 / sum p', '-', lambda r, v: _num(r['x_star']['work_conserving'], 2)),
+        ('limit is a consensus', '-', lambda r, v: _num(r['x_star']['limit_is_consensus'])),
+        ('limit (discrete, no service)', '-', lambda r, v: _limit(r['x_star']['limit'])),
+    ]
+    for eps in result['eps']:
+        rows += _eps_rows(eps)
+    rows += [
+        ('step: alpha < 1/d_max(A_max)', '-', lambda r, v: _step(r['step_condition'], '')),
+        ('step: alpha < 1/max|G_ii|', '-',
+         lambda r, v: _step(r['step_condition'], 'generator_')),
+    ]
+    a3 = result['a3']
+    a3_text = (f'yes (root {a3["root"]})' if a3['holds'] else
+               f'no ({a3["source_components"]} source components, '
+               f'{a3["links_without_entry"]} links without entry)')
+    rows.append(('A3 (spanning tree, entries)', '-', lambda r, v: a3_text))
+    return rows
+
+
+def _eps_rows(eps: float) -> list[Row]:
+    """The T(eps) rows of one eps: NL_Teps and T33-1, in tau and in ticks."""
+    def times(r: Mapping[str, Any], v: str) -> Mapping[str, Any]:
+        return _times(r, eps, STAR[v])
+    paper_t = PAPER_SIX_NODE['T'].get(eps)
+    return [
+        (f'T({eps:g}) tau [x* used]', _num(paper_t) + (' [mean_x0]' if paper_t else ''),
+         lambda r, v: _t(times(r, v), 'T', STAR[v])),
+        (f'T({eps:g}) ticks (first tick)', '-', lambda r, v: _ticks(times(r, v), 'T')),
+        (f'T33-1: T({eps:g}/4) tau', '-', lambda r, v: _t(times(r, v), 'T33', STAR[v])),
+        (f'T33-1: T({eps:g}/4) ticks', '-', lambda r, v: _ticks(times(r, v), 'T33')),
+    ]
+
+
+def _aligned(cols: list[str], rows: list[tuple[str, list[str]]]) -> list[str]:
+    """The column heads and the rows, each column padded to its widest cell."""
+    width0 = max(len(label) for label, _ in rows) + 2
+    widths = [max(len(c), *(len(vals[k]) for _, vals in rows)) + 2 for k, c in enumerate(cols)]
+    lines = [' ' * width0 + ''.join(c.ljust(w) for c, w in zip(cols, widths))]
+    for label, vals in rows:
+        lines.append(label.ljust(width0) + ''.join(v.ljust(w) for v, w in zip(vals, widths)))
+    return lines
+
+
 def _limit(values: list[float] | None) -> str:
     if values is None:
         return '-'
@@ -152,11 +177,11 @@ def _limit(values: list[float] | None) -> str:
     return ' '.join(f'{v:.1f}' for v in values)
 
 
-def _t(entry: dict, key: str, star: str) -> str:
+def _t(entry: Mapping[str, Any], key: str, star: str) -> str:
     return f'{_num(entry.get(f"{key}_tau"))} [{star}]' if entry else '-'
 
 
-def _ticks(entry: dict, key: str) -> str:
+def _ticks(entry: Mapping[str, Any], key: str) -> str:
     if not entry or entry.get(f'{key}_tau') is None:
         return '-'
     exact, first = entry[f'{key}_ticks'], entry[f'{key}_first_tick']
@@ -164,13 +189,13 @@ def _ticks(entry: dict, key: str) -> str:
             f'- ({first if first is not None else "> 1e15"})')
 
 
-def _step(cond: dict, prefix: str) -> str:
+def _step(cond: Mapping[str, Any], prefix: str) -> str:
     bound = cond[f'{prefix}bound']
     return (f'{cond["alpha"]:g} < {_num(bound)}: {_num(cond[f"{prefix}holds"])}'
             if bound is not None else f'{cond["alpha"]:g} < inf: yes')
 
 
-def _eigen_table(result: dict, names: list[str]) -> list[str]:
+def _eigen_table(result: Mapping[str, Any], names: list[str]) -> list[str]:
     variants = result['variants']
     dims = {v: variants[v]['dimension'] for v in names}
     shown = min(EIGEN_ROWS, max(dims.values()))
@@ -200,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(text)
         sys.stdout.flush()
     except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
-        sys.stdout = None  # type: ignore[assignment]
+        sys.stdout = None
     return 0
 
 
