@@ -17,11 +17,12 @@ Runs the theory and the simulator on the shipped scenarios and writes, under ``-
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import json
 from pathlib import Path
 import sys
 import time
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -42,7 +43,7 @@ def _plt():
     return plt
 
 
-def _theory_T(report: dict[str, Any], variant: str, eps: float) -> dict[str, Any]:
+def _theory_T(report: Mapping[str, Any], variant: str, eps: float) -> Mapping[str, Any]:
     # as lb-theory: the printed R with the paper's x* = mean(x0), the protocol with the
     # Lemma's x* (left eigenvector)
     star = 'mean_x0' if variant == 'printed' else 'lemma'
@@ -52,6 +53,18 @@ def _theory_T(report: dict[str, Any], variant: str, eps: float) -> dict[str, Any
     raise KeyError(eps)
 
 
+@dataclass(frozen=True)
+class _SixSpecial:
+    """The six-node special case as run: the stochastic replicas and the averaged model."""
+
+    scen: Scenario
+    run: sim.SimResult
+    replicas: int
+    x: np.ndarray    # (T+1, n) the loads of the first replica
+    avg: np.ndarray  # (T+1, n) the discrete averaged model
+    ode: np.ndarray  # (T+1, n) the averaged model's ODE (e2)
+
+
 def six_special(out: Path, quick: bool) -> dict[str, Any]:
     """Fig. 2: trajectories with T(eps) marked; Fig. 3: stochastic against averaged."""
     plt = _plt()
@@ -59,12 +72,20 @@ def six_special(out: Path, quick: bool) -> dict[str, Any]:
     report = theory.analyse(scen, eps=EPS)
     replicas = 20 if quick else 200
     run = sim.simulate(scen, mode='paper', replicas=replicas)
-    x = run.loads[:, 0, :].astype(float)
-    ticks = run.record_ticks
-    avg = theory.averaged_trajectory(scen, run.ticks, kind='discrete')
-    ode = theory.averaged_trajectory(scen, run.ticks, kind='ode')
+    six = _SixSpecial(scen, run, replicas, x=run.loads[:, 0, :].astype(float),
+                      avg=theory.averaged_trajectory(scen, run.ticks, kind='discrete'),
+                      ode=theory.averaged_trajectory(scen, run.ticks, kind='ode'))
+    numbers = _six_special_numbers(six, report)
+    _plot_six_special(plt, out / 'six_special.png', six, numbers)
+    _plot_six_compare(plt, out / 'six_compare.png', six)
+    return numbers
+
+
+def _six_special_numbers(six: _SixSpecial, report: Mapping[str, Any]) -> dict[str, Any]:
+    """Fig. 2's numbers: T(eps) by the theory and measured, |Re lambda2|, the floor."""
+    run, avg = six.run, six.avg
     dist2 = ((run.loads.astype(float) - avg[:, None, :]) ** 2).sum(axis=2)  # (T+1, R)
-    numbers: dict[str, Any] = {'replicas': replicas, 'ticks': run.ticks, 'eps': {}}
+    numbers: dict[str, Any] = {'replicas': six.replicas, 'ticks': run.ticks, 'eps': {}}
     for eps in EPS:
         printed = _theory_T(report, 'printed', eps)
         proto = _theory_T(report, 'protocol', eps)
@@ -87,12 +108,17 @@ def six_special(out: Path, quick: bool) -> dict[str, Any]:
         'E_max_t_sq': float(dist2.max(axis=0).mean()),
         'max_t_E_sq': float(dist2.mean(axis=1).max()),
         'E_sq_final': float(dist2[-1].mean()),
-        'ode_vs_discrete_max_abs': float(np.abs(ode - avg).max()),
+        'ode_vs_discrete_max_abs': float(np.abs(six.ode - avg).max()),
     }
+    return numbers
 
+
+def _plot_six_special(plt: Any, path: Path, six: _SixSpecial, numbers: Mapping[str, Any]) -> None:
+    """Fig. 2: one run's loads, and the squared deviation from the mean, with T(eps) marked."""
+    run, ticks, avg = six.run, six.run.record_ticks, six.avg
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.4))
-    for i in range(scen.n):
-        ax.plot(ticks, x[:, i], lw=1.2, label=f'agent {i + 1}')
+    for i in range(six.scen.n):
+        ax.plot(ticks, six.x[:, i], lw=1.2, label=f'agent {i + 1}')
     styles = {0.1: '--', 1.0: ':'}
     for eps in EPS:
         e = numbers['eps'][str(eps)]
@@ -110,18 +136,22 @@ def six_special(out: Path, quick: bool) -> dict[str, Any]:
     ax.legend(fontsize=7, ncol=2)
     ms = ((run.loads - run.loads.mean(axis=2, keepdims=True)) ** 2).mean(axis=1).max(axis=1)
     avg_ms = ((avg - avg.mean(axis=1, keepdims=True)) ** 2).max(axis=1)
-    ax2.semilogy(ticks, ms, label=f'stochastic: max_i E(x_i - x̄)², {replicas} runs')
+    ax2.semilogy(ticks, ms, label=f'stochastic: max_i E(x_i - x̄)², {six.replicas} runs')
     ax2.semilogy(ticks, np.maximum(avg_ms, 1e-12), '--', label='averaged model')
     ax2.set(xlabel='tick t', ylabel='squared deviation from the mean load',
             title='Distance to consensus and T(ε)')
     ax2.set_ylim(1e-3, None)
     ax2.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / 'six_special.png', dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
 
+
+def _plot_six_compare(plt: Any, path: Path, six: _SixSpecial) -> None:
+    """Fig. 3: stochastic runs (one, and the 5-95 % band) against the averaged model."""
+    run, ticks, x, avg = six.run, six.run.record_ticks, six.x, six.avg
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
-    for i in range(scen.n):
+    for i in range(six.scen.n):
         axes[0].plot(ticks, x[:, i], ':', lw=1.2, color=f'C{i}')
         axes[0].plot(ticks, avg[:, i], '--', lw=1.0, color=f'C{i}')
     axes[0].set(title='all agents (dotted: stochastic, dashed: averaged)', xlabel='tick t',
@@ -130,17 +160,16 @@ def six_special(out: Path, quick: bool) -> dict[str, Any]:
         ax = axes[k + 1]
         lo, hi = np.percentile(run.loads[:, :, i], [5, 95], axis=1)
         ax.fill_between(ticks, lo, hi, color=f'C{i}', alpha=0.25,
-                        label=f'5-95 % of {replicas} runs')
+                        label=f'5-95 % of {six.replicas} runs')
         ax.plot(ticks, x[:, i], ':', color=f'C{i}', label='one stochastic run')
         ax.plot(ticks, avg[:, i], '--', color='k', lw=1, label='averaged (discrete)')
-        ax.plot(ticks, ode[:, i], '-', color='tab:gray', lw=0.8, label='averaged (ODE e2)')
+        ax.plot(ticks, six.ode[:, i], '-', color='tab:gray', lw=0.8, label='averaged (ODE e2)')
         ax.set(title=f'agent {i + 1}', xlabel='tick t')
         ax.set_xlim(0, min(run.ticks, 200))
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / 'six_compare.png', dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return numbers
 
 
 def six_general(out: Path, quick: bool) -> dict[str, Any]:
@@ -278,77 +307,95 @@ def _fmt(value, spec: str) -> str:
     return '-' if value is None else format(value, spec)
 
 
-def write_report(out: Path, numbers: dict[str, Any]) -> Path:
+def write_report(out: Path, numbers: Mapping[str, Any]) -> Path:
     """report.md: the headline numbers beside the paper's, and the figures."""
     lines = ['# lb_consensus: the paper\'s results', '',
              'Produced by `make paper` (`python -m lb_consensus.cli.paper`). Numbers in '
              '`numbers.json`.', '']
-    six = numbers.get('six_special')
-    if six:
-        lam = six['abs_re_lambda2']
-        lines += ['## Six-node special case', '',
-                  f'|Re λ2|: paper 0.7737, printed R {lam["printed"]:.4f}, '
-                  f'protocol (Nat_12 as run) {lam["protocol"]:.4f}.', '',
-                  '| ε | paper T(ε) (τ) | ours, printed R (τ / ticks) | '
-                  'ours, protocol (τ / ticks) | averaged model (ticks) | '
-                  f'measured, mean square over {six["replicas"]} runs (ticks) |',
-                  '|---|---|---|---|---|---|']
-        for eps, e in six['eps'].items():
-            lines.append(
-                f'| {eps} | {e["paper_T_tau"]} | {e["printed_T_tau"]:.4f} / '
-                f'{e["printed_T_ticks"]:.0f} | {e["protocol_T_tau"]:.4f} / '
-                f'{e["protocol_T_ticks"]:.0f} | {_never(e["averaged_model_ticks"])} | '
-                f'{_never(e["measured_ticks"])} |')
-        fl = six['mean_square_floor']
-        lines += ['', 'The theory\'s T(ε) is for the pure consensus dynamics (f(x, u) = u). The '
-                  'runs also serve p_i per tick (the -1 of Nat_12): with delayed '
-                  'measurements a common drift of -1 per tick makes every delayed neighbour '
-                  'look more loaded than it is, which leaves a steady offset; noise adds a '
-                  f'floor. max_i E(x_i - x̄)² settles at {fl["stochastic"]:.3g} in the runs '
-                  f'and {fl["averaged_model"]:.3g} in the averaged model, so an ε below '
-                  'that is never reached ("never").']
-        d = six['distance_to_averaged']
-        lines += ['', f'Distance to the averaged model over {six["replicas"]} runs: '
-                  f'E max_t ||x_t - x̄(τ_t)||² = {d["E_max_t_sq"]:.3g}, '
-                  f'max_t E||·||² = {d["max_t_E_sq"]:.3g}; ODE against discrete averaged '
-                  f'model: max |Δ| = {d["ode_vs_discrete_max_abs"]:.3g}.', '',
-                  '![six_special](six_special.png)', '', '![six_compare](six_compare.png)',
-                  '']
-    gen = numbers.get('six_general')
-    if gen:
-        lines += ['## Six-node general case (new jobs)', '',
-                  f'Err: {gen["err_initial"]:.1f} at t = 0, median '
-                  f'{gen["err_median_during_arrivals"]:.2f} and max '
-                  f'{gen["err_max_during_arrivals"]:.2f} while jobs arrive, '
-                  f'{gen["err_final"]:.3g} at the end.', '', '![six_general](six_general.png)',
-                  '']
-    st = numbers.get('step_sizes')
-    if st:
-        lines += ['## Step sizes', '', f'1/d_max = {st["one_over_d_max"]:.3f}.', '',
-                  '| step | first tick with Err <= 1 | Err at t = 100 | final Err |',
-                  '|---|---|---|---|']
-        for k, v in st.items():
-            if isinstance(v, dict):
-                lines.append(f'| {k} | {v["first_tick_err_below_1"]} | '
-                             f'{v["err_at_100"]:.3g} | {v["err_final"]:.3g} |')
-        lines += ['', '![step_sizes](step_sizes.png)', '']
     ring = {k: v for k, v in numbers.items() if k.startswith('ring_1024')}
-    if ring:
-        lines += ['## 1024 agents, 10^6 jobs', '',
-                  '| case | makespan with | without | ratio | mean |D| with | without | ratio |',
-                  '|---|---|---|---|---|---|---|']
-        for k, v in ring.items():
-            r1 = v['makespan_ratio_without_over_with']
-            r2 = v['mean_abs_D_ratio_without_over_with']
-            lines.append(f'| {k} | {_never(v["makespan_with"])} | '
-                         f'{_never(v["makespan_without"])} | {_fmt(r1, ".2f")} | '
-                         f'{v["mean_abs_D_with"]:.3g} | {v["mean_abs_D_without"]:.3g} | '
-                         f'{_fmt(r2, ".1f")} |')
-        lines += ['', '"never": not all jobs done within the run.']
-        lines += ['', '![ring_1024](ring_1024.png)', '']
+    for part, section in ((numbers.get('six_special'), _six_special_section),
+                          (numbers.get('six_general'), _six_general_section),
+                          (numbers.get('step_sizes'), _step_sizes_section),
+                          (ring, _ring_section)):
+        if part:  # a part left out (--skip-ring) has no section
+            lines += section(part)
     path = out / 'report.md'
     path.write_text('\n'.join(lines) + '\n')
     return path
+
+
+def _six_special_section(six: Mapping[str, Any]) -> list[str]:
+    """|Re lambda2|, the T(eps) table, the noise floor and the distance to the averaged model."""
+    lam = six['abs_re_lambda2']
+    lines = ['## Six-node special case', '',
+             f'|Re λ2|: paper 0.7737, printed R {lam["printed"]:.4f}, '
+             f'protocol (Nat_12 as run) {lam["protocol"]:.4f}.', '',
+             '| ε | paper T(ε) (τ) | ours, printed R (τ / ticks) | '
+             'ours, protocol (τ / ticks) | averaged model (ticks) | '
+             f'measured, mean square over {six["replicas"]} runs (ticks) |',
+             '|---|---|---|---|---|---|']
+    for eps, e in six['eps'].items():
+        lines.append(
+            f'| {eps} | {e["paper_T_tau"]} | {e["printed_T_tau"]:.4f} / '
+            f'{e["printed_T_ticks"]:.0f} | {e["protocol_T_tau"]:.4f} / '
+            f'{e["protocol_T_ticks"]:.0f} | {_never(e["averaged_model_ticks"])} | '
+            f'{_never(e["measured_ticks"])} |')
+    fl = six['mean_square_floor']
+    lines += ['', 'The theory\'s T(ε) is for the pure consensus dynamics (f(x, u) = u). The '
+              'runs also serve p_i per tick (the -1 of Nat_12): with delayed '
+              'measurements a common drift of -1 per tick makes every delayed neighbour '
+              'look more loaded than it is, which leaves a steady offset; noise adds a '
+              f'floor. max_i E(x_i - x̄)² settles at {fl["stochastic"]:.3g} in the runs '
+              f'and {fl["averaged_model"]:.3g} in the averaged model, so an ε below '
+              'that is never reached ("never").']
+    d = six['distance_to_averaged']
+    lines += ['', f'Distance to the averaged model over {six["replicas"]} runs: '
+              f'E max_t ||x_t - x̄(τ_t)||² = {d["E_max_t_sq"]:.3g}, '
+              f'max_t E||·||² = {d["max_t_E_sq"]:.3g}; ODE against discrete averaged '
+              f'model: max |Δ| = {d["ode_vs_discrete_max_abs"]:.3g}.', '',
+              '![six_special](six_special.png)', '', '![six_compare](six_compare.png)',
+              '']
+    return lines
+
+
+def _six_general_section(gen: Mapping[str, Any]) -> list[str]:
+    """Err(t) at the start, while jobs arrive, and at the end."""
+    return ['## Six-node general case (new jobs)', '',
+            f'Err: {gen["err_initial"]:.1f} at t = 0, median '
+            f'{gen["err_median_during_arrivals"]:.2f} and max '
+            f'{gen["err_max_during_arrivals"]:.2f} while jobs arrive, '
+            f'{gen["err_final"]:.3g} at the end.', '', '![six_general](six_general.png)',
+            '']
+
+
+def _step_sizes_section(st: Mapping[str, Any]) -> list[str]:
+    """One table row per step size."""
+    lines = ['## Step sizes', '', f'1/d_max = {st["one_over_d_max"]:.3f}.', '',
+             '| step | first tick with Err <= 1 | Err at t = 100 | final Err |',
+             '|---|---|---|---|']
+    for k, v in st.items():
+        if isinstance(v, dict):
+            lines.append(f'| {k} | {v["first_tick_err_below_1"]} | '
+                         f'{v["err_at_100"]:.3g} | {v["err_final"]:.3g} |')
+    lines += ['', '![step_sizes](step_sizes.png)', '']
+    return lines
+
+
+def _ring_section(ring: Mapping[str, Any]) -> list[str]:
+    """Makespan and mean |D| with against without redistribution, per 1024-agent case."""
+    lines = ['## 1024 agents, 10^6 jobs', '',
+             '| case | makespan with | without | ratio | mean |D| with | without | ratio |',
+             '|---|---|---|---|---|---|---|']
+    for k, v in ring.items():
+        r1 = v['makespan_ratio_without_over_with']
+        r2 = v['mean_abs_D_ratio_without_over_with']
+        lines.append(f'| {k} | {_never(v["makespan_with"])} | '
+                     f'{_never(v["makespan_without"])} | {_fmt(r1, ".2f")} | '
+                     f'{v["mean_abs_D_with"]:.3g} | {v["mean_abs_D_without"]:.3g} | '
+                     f'{_fmt(r2, ".1f")} |')
+    lines += ['', '"never": not all jobs done within the run.']
+    lines += ['', '![ring_1024](ring_1024.png)', '']
+    return lines
 
 
 @command('lb-paper')
