@@ -36,13 +36,16 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any
+from typing import Any, Mapping, NamedTuple, Sequence, TYPE_CHECKING, TypedDict
 
 import numpy as np
 
 from lb_consensus.cli.errors import command, Parser
 from lb_consensus.nodes.launch_plan import executable
 from lb_consensus.core.scenario import load_scenario
+
+if TYPE_CHECKING:
+    from lb_consensus.analysis.run import Run
 
 __all__ = ['CASES', 'main', 'run_case', 'recovery_ticks', 'rms_deviation']
 
@@ -84,7 +87,7 @@ def recovery_ticks(err: np.ndarray, after: int, eps: float, hold: int = HOLD) ->
 class _Launch:
     """An lb-launch child whose output is kept, and the moment it printed tick 0."""
 
-    def __init__(self, args: list[str], env: dict, log: Path, prefix: list[str] = ()) -> None:
+    def __init__(self, args: list[str], env: dict, log: Path, prefix: Sequence[str] = ()) -> None:
         self.log = log
         self.lines: list[str] = []
         self.tick0: float | None = None  # time.monotonic() of tick 0
@@ -94,6 +97,7 @@ class _Launch:
         self._reader.start()
 
     def _read(self) -> None:
+        assert self.proc.stdout is not None  # stdout=PIPE
         with open(self.log, 'w') as out:
             for line in self.proc.stdout:
                 out.write(line)
@@ -234,97 +238,56 @@ def _restored_tick(log: Path, start_ns: int, period: float) -> int | None:
     return int((float(m.group(1)) * 1e9 - start_ns) / (period * 1e9)) + 1
 
 
-def _journal_jobs(path: Path) -> dict[str, int]:
-    """Jobs held in an agent's journal: its queue and its unacknowledged transfers."""
+class _Journal(TypedDict):
+    """What a dead agent's journal holds at its last committed tick."""
+
+    tick: int | None
+    queued: int   # jobs in its queue
+    pending: int  # jobs in its unacknowledged transfers
+
+
+def _journal_jobs(path: Path) -> tuple[_Journal, list[int]]:
+    """Jobs held in an agent's journal: its queue and its unacknowledged transfers; and the
+    ids of the completions still in its outbox (done, maybe never reported)."""
     from lb_consensus.core.journal import Journal
 
     last = Journal(path.parent, int(path.stem.split('_')[1])).load() if path.exists() else None
     if last is None:
-        return {'tick': None, 'queued': 0, 'pending': 0, 'outbox_completed': []}
+        return {'tick': None, 'queued': 0, 'pending': 0}, []
     snap = last[1]
-    return {'tick': last[0], 'queued': len(snap['queue']['jobs']),
-            'pending': sum(len(jobs) for _, _, jobs, *_ in snap['pending']),
-            'outbox_completed': [int(j) for j in (snap.get('outbox') or {}).get('completed',
-                                                                                [])]}
+    return ({'tick': last[0], 'queued': len(snap['queue']['jobs']),
+             'pending': sum(len(jobs) for _, _, jobs, *_ in snap['pending'])},
+            [int(j) for j in (snap.get('outbox') or {}).get('completed', [])])
+
+
+class _Window(NamedTuple):
+    """A case's fault as the bag shows it."""
+
+    start: int          # the fault's tick (the partition: the cut)
+    end: int            # back from it: the restart, the heal (0: no fault)
+    agents: list[int]   # consensus is measured among them
+    cuts: dict[str, Any] | None = None  # the partition's cut and heal times
 
 
 def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
            fault_ticks: int) -> dict[str, Any]:
+    """A case's result from its bag: the job ledger, the consensus error and its recovery."""
     from lb_consensus import analysis
     from lb_consensus.core import workload
 
     run = analysis.load_run(bag)
     led = analysis.ledger(run)
-    st = led['status']
-    c = led['counts']
-    dup_arrivals = sum(1 for p in led['problems'] if 'arrived' in p and 'times' in p)
     q = np.nan_to_num(run.filled('queue_length'))
     p = np.broadcast_to(np.asarray(run.scenario.agents.productivity, float), q.shape)
-    T = run.ticks
-    agents = list(range(run.n))
     logs = Path(f'{bag}.logs')
-    fault_end = fault_at
-    if case in ('kill_restart', 'host_kill_restart'):
-        # back: the first tick after the kill at which every victim published again
-        victims = [VICTIM] if case == 'kill_restart' else HOST_B
-        gone = ~run.present[:, victims].all(axis=1)
-        after = np.flatnonzero(~gone[fault_at:]) + fault_at
-        down = np.flatnonzero(gone[fault_at:])
-        fault_end = int(after[after > fault_at + down[0]][0]) if len(down) and \
-            (after > fault_at + down[0]).any() else fault_at
-    elif case == 'source_restart':
-        back = _restored_tick(logs / 'job_source.log', run.start_ns, run.tick_period)
-        fault_end = back if back is not None else fault_at
-    elif case == 'kill_no_restart':
-        agents = [i for i in agents if i != VICTIM]
-    elif case == 'partition':
-        cuts = json.loads((work / 'cuts.json').read_text())
-        fault_at, fault_end = cuts['cut_tick'], cuts['heal_tick']
-    elif case in ('baseline', 'loss_dup'):
-        fault_end = 0
-    err = rms_deviation(q, p, agents)
-    res: dict[str, Any] = {
-        'case': case,
-        'jobs_injected': st['arrived'], 'initial': st['initial'], 'new': st['new'],
-        'completed': st['completed'], 'queued': st['queued'], 'in_flight': st['in_flight'],
-        'lost': c['lost'] + c['wrong_agent'],
-        'duplicated': c['double_completion'] + c['from_nowhere'] + dup_arrivals,
-        'ledger_balanced': led['balanced'], 'bag_complete': led['bag_complete'],
-        'problems': led['problems'][:3],
-        'ticks': T, 'fault_tick': fault_at if case not in ('baseline', 'loss_dup') else None,
-        'fault_end_tick': fault_end if case not in ('baseline', 'loss_dup') else None,
-        'eps': eps,
-        'err_before': _median(err, fault_at - 30, fault_at),
-        'err_peak': float(err[fault_at:].max()) if T > fault_at else None,
-        'err_final': float(err[-1]),
-        'ticks_back_to_eps': recovery_ticks(err, fault_end, eps),
-        # and how much of the rest of the run it stays there
-        'share_within_eps_after': round(float(np.mean(err[fault_end:] <= eps)), 3)
-        if T > fault_end else None,
-        'missing_agent_ticks': run.missing_ticks,
-    }
+    window = _fault_window(case, run, work, logs, fault_at)
+    err = rms_deviation(q, p, window.agents)
+    res: dict[str, Any] = {'case': case, **_ledger_counts(led),
+                           **_consensus(case, run, err, window, eps)}
     if case == 'kill_no_restart':
-        # the dead agent's jobs: those the bag leaves queued there must be in its journal
-        # (plus the completions of its last tick, if it died before reporting them); its
-        # pending transfers the bag shows accepted are the receivers' (a restart resolves
-        # them), the others are in flight
-        held = _journal_jobs(logs / 'journal' / f'agent_{VICTIM}.sqlite')
-        unreported = len(set(held.pop('outbox_completed')) - set(run.completions['id'].tolist()))
-        bag = led['held_at_end'][VICTIM]
-        res['held_by_dead_journal'] = held['queued']
-        res['dead_journal'] = {**held, 'completed_unreported': unreported,
-                               'bag_queued_there': bag['queued'],
-                               'bag_in_flight_from_it': bag['in_flight_from']}
-        res['journal_matches_bag'] = held['queued'] + unreported == bag['queued']
-        res['consensus_among'] = agents
+        res.update(_dead_journal(run, led, logs, window.agents))
     if case == 'partition':
-        lo, hi = (fault_at + fault_end) // 2, fault_end  # the second half of the cut
-        res['partition'] = {
-            side: {'agents': ids, 'err_within_while_cut': _median(
-                rms_deviation(q, p, ids), lo, hi),
-                'err_whole_while_cut': _median(err, lo, hi)}
-            for side, ids in (('host_0', HOST_A), ('host_1', HOST_B))}
-        res['partition']['timing'] = cuts
+        res['partition'] = _partition_sides(q, p, err, window)
     if case == 'source_restart' or run.scenario.arrivals.kind != 'none':
         res['source'] = _source_check(run, workload)
     res['unverified'] = led['unverified']
@@ -333,6 +296,96 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
                          and res['ticks_back_to_eps'] is not None
                          and res.get('source', {}).get('skipped_jobs', 0) == 0)
     return res
+
+
+def _fault_window(case: str, run: Run, work: Path, logs: Path, fault_at: int) -> _Window:
+    """Where the case's fault starts and ends in the bag, and whom consensus counts."""
+    agents = list(range(run.n))
+    if case in ('kill_restart', 'host_kill_restart'):
+        victims = [VICTIM] if case == 'kill_restart' else HOST_B
+        return _Window(fault_at, _back_tick(run.present[:, victims], fault_at), agents)
+    if case == 'source_restart':
+        back = _restored_tick(logs / 'job_source.log', run.start_ns, run.tick_period)
+        return _Window(fault_at, back if back is not None else fault_at, agents)
+    if case == 'kill_no_restart':
+        return _Window(fault_at, fault_at, [i for i in agents if i != VICTIM])
+    if case == 'partition':
+        cuts = json.loads((work / 'cuts.json').read_text())
+        return _Window(cuts['cut_tick'], cuts['heal_tick'], agents, cuts)
+    return _Window(fault_at, 0 if case in ('baseline', 'loss_dup') else fault_at, agents)
+
+
+def _back_tick(present: np.ndarray, fault_at: int) -> int:
+    """The first tick after the kill at which every victim published again (present: (T, k)
+    of the victims); ``fault_at`` if they never went missing or never came back."""
+    gone = ~np.all(present, axis=1)
+    after = np.flatnonzero(~gone[fault_at:]) + fault_at
+    down = np.flatnonzero(gone[fault_at:])
+    if len(down) and (after > fault_at + down[0]).any():
+        return int(after[after > fault_at + down[0]][0])
+    return fault_at
+
+
+def _ledger_counts(led: Mapping[str, Any]) -> dict[str, Any]:
+    """The ledger's jobs by status, the lost and the duplicated ones (both must be 0)."""
+    st, c = led['status'], led['counts']
+    dup_arrivals = sum(1 for p in led['problems'] if 'arrived' in p and 'times' in p)
+    return {
+        'jobs_injected': st['arrived'], 'initial': st['initial'], 'new': st['new'],
+        'completed': st['completed'], 'queued': st['queued'], 'in_flight': st['in_flight'],
+        'lost': c['lost'] + c['wrong_agent'],
+        'duplicated': c['double_completion'] + c['from_nowhere'] + dup_arrivals,
+        'ledger_balanced': led['balanced'], 'bag_complete': led['bag_complete'],
+        'problems': led['problems'][:3]}
+
+
+def _consensus(case: str, run: Run, err: np.ndarray, w: _Window, eps: float) -> dict[str, Any]:
+    """The RMS deviation before, at the peak of and after the fault; the ticks back to eps."""
+    fault = case not in ('baseline', 'loss_dup')
+    T = run.ticks
+    return {
+        'ticks': T, 'fault_tick': w.start if fault else None,
+        'fault_end_tick': w.end if fault else None,
+        'eps': eps,
+        'err_before': _median(err, w.start - 30, w.start),
+        'err_peak': float(err[w.start:].max()) if T > w.start else None,
+        'err_final': float(err[-1]),
+        'ticks_back_to_eps': recovery_ticks(err, w.end, eps),
+        # and how much of the rest of the run it stays there
+        'share_within_eps_after': round(float(np.mean(err[w.end:] <= eps)), 3)
+        if T > w.end else None,
+        'missing_agent_ticks': run.missing_ticks,
+    }
+
+
+def _dead_journal(run: Run, led: Mapping[str, Any], logs: Path,
+                  agents: list[int]) -> dict[str, Any]:
+    """kill_no_restart: the jobs the bag leaves queued at the dead agent are in its journal.
+
+    Plus the completions of its last tick, if it died before reporting them; its pending
+    transfers the bag shows accepted are the receivers' (a restart resolves them), the
+    others are in flight."""
+    held, outbox_completed = _journal_jobs(logs / 'journal' / f'agent_{VICTIM}.sqlite')
+    unreported = len(set(outbox_completed) - set(run.completions['id'].tolist()))
+    there = led['held_at_end'][VICTIM]
+    return {'held_by_dead_journal': held['queued'],
+            'dead_journal': {**held, 'completed_unreported': unreported,
+                             'bag_queued_there': there['queued'],
+                             'bag_in_flight_from_it': there['in_flight_from']},
+            'journal_matches_bag': held['queued'] + unreported == there['queued'],
+            'consensus_among': agents}
+
+
+def _partition_sides(q: np.ndarray, p: np.ndarray, err: np.ndarray,
+                     w: _Window) -> dict[str, Any]:
+    """Each host's RMS deviation within itself and of the whole, in the cut's second half."""
+    lo, hi = (w.start + w.end) // 2, w.end
+    sides: dict[str, Any] = {
+        side: {'agents': ids, 'err_within_while_cut': _median(rms_deviation(q, p, ids), lo, hi),
+               'err_whole_while_cut': _median(err, lo, hi)}
+        for side, ids in (('host_0', HOST_A), ('host_1', HOST_B))}
+    sides['timing'] = w.cuts
+    return sides
 
 
 def _median(v: np.ndarray, lo: int, hi: int) -> float | None:
@@ -352,7 +405,7 @@ def _source_check(run, workload) -> dict[str, Any]:
     due = offset + np.flatnonzero(jobs.ticks <= last)
     uniq, counts = np.unique(ids, return_counts=True)
     # a batch sent twice carries the same jobs under the same batch id: one emission
-    by_batch = {}
+    by_batch: dict[int, set[int]] = {}
     for b, j in zip(A['batch_id'][A['job_batch']].tolist(), ids.tolist()):
         by_batch.setdefault(j, set()).add(b)
     return {'jobs_due': int(len(due)), 'jobs_emitted': int(len(uniq)),
