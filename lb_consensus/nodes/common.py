@@ -171,13 +171,12 @@ class _Watchdog(threading.Timer):
         super().cancel()
 
 
-def _arm_backstop(seconds: float) -> bool:
+def _arm_backstop(seconds: float) -> None:
     """Dump the stacks to stderr and _exit(1) in ``seconds`` (see BACKSTOP_AFTER_S)."""
     try:
         faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
-    except (AttributeError, ValueError, OSError):  # stderr without a file descriptor
-        return False
-    return True
+    except (AttributeError, ValueError, OSError):  # a stderr without a file descriptor
+        pass  # (pytest's capsys): the Python watchdog alone
 
 
 def exit_watchdog(name: str, seconds: float = WATCHDOG_S,
