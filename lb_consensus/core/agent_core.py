@@ -26,14 +26,16 @@ queue, in one pending transfer, or completed.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from lb_consensus.core import protocol
-from lb_consensus.core.scenario import Scenario, ScenarioError
+from lb_consensus.core.scenario import (Mode, NoiseKind, Scenario, ScenarioError, StepKind,
+                                        WeightRule)
 
 __all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'OutTransfer',
            'TickActions', 'MeasurementRefused']
@@ -124,13 +126,13 @@ class AgentQueue:
         taken.reverse()
         return taken
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> dict[str, Any]:
         """The queue as plain data (jobs head first, the head's remaining work)."""
         return {'jobs': [list(j) for j in self._jobs], 'head_remaining': self.head_remaining,
                 'work': self.work, 'moved': [[k, v] for k, v in self._moved_tick.items()]}
 
     @classmethod
-    def from_snapshot(cls, snap: dict) -> AgentQueue:
+    def from_snapshot(cls, snap: dict[str, Any]) -> AgentQueue:
         q = cls()
         q._jobs = deque(JobRecord(int(i), float(c), int(ns), int(t))
                         for i, c, ns, t in snap['jobs'])
@@ -157,13 +159,13 @@ class AgentConfig:
     in_probability: tuple[float, ...]    # their appearance probabilities
     in_delay: tuple[tuple[float, ...], ...]  # p_k per in-link
     out_links: tuple[int, ...]           # agents that hear it (targets of links i -> k)
-    weights: str = 'paper'
-    mode: str = 'paper'
-    step_kind: str = 'constant'
+    weights: WeightRule = 'paper'
+    mode: Mode = 'paper'
+    step_kind: StepKind = 'constant'
     alpha: float = 0.1
     step_a: float = 1.0
     step_b: float = 1.0
-    noise: str = 'none'
+    noise: NoiseKind = 'none'
     sigma_own: float = 0.0
     sigma_neighbor: float = 0.0
     max_delay: int = 0
@@ -175,7 +177,7 @@ class AgentConfig:
     productivities: tuple[float, ...] = ()
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: str | None = None,
+    def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: Mode | None = None,
                       retry_ticks: int = 3, redistribution: bool = True) -> AgentConfig:
         """The agent's view of a scenario (links with a random extra part need the topology)."""
         n = scenario.n
@@ -270,7 +272,7 @@ class TickActions:
 class AgentCore:
     """One agent: its queue, what it heard, its transfers, and the protocol step."""
 
-    def __init__(self, cfg: AgentConfig, *, initial_jobs: list[JobRecord] = (),
+    def __init__(self, cfg: AgentConfig, *, initial_jobs: Sequence[JobRecord] = (),
                  initial_queue: float | None = None) -> None:
         self.cfg = cfg
         self.id = cfg.agent_id
@@ -308,7 +310,7 @@ class AgentCore:
 
     # -- durability: everything a restarted agent needs, as plain data ----------------------
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> dict[str, Any]:
         """The agent's state as JSON-able data: queue, pending transfers, what it applied."""
         return {
             'version': 1, 'agent_id': self.id, 'mode': self.cfg.mode,
@@ -322,7 +324,7 @@ class AgentCore:
             'work': dict(self.work), 'rng': self.rng.bit_generator.state,
         }
 
-    def restore(self, snap: dict) -> None:
+    def restore(self, snap: dict[str, Any]) -> None:
         """Take over a snapshot (a restarted agent): jobs, pending transfers, applied ids."""
         if snap.get('agent_id') != self.id or snap.get('mode') != self.cfg.mode:
             raise ValueError(f'journal: snapshot of agent {snap.get("agent_id")} in mode '
@@ -392,13 +394,14 @@ class AgentCore:
             raise MeasurementRefused(reason)
         self._heard[topic_agent].append(_Measurement(tick, queue, productivity, stamp_ns))
 
-    def on_topology(self, tick: int, sources, targets) -> None:
+    def on_topology(self, tick: int, sources: Iterable[int] | np.ndarray,
+                    targets: Iterable[int] | np.ndarray) -> None:
         """The links open in ``tick`` (all of them): keep the in-links of this agent."""
         src = np.asarray(sources, dtype=np.int64)
         dst = np.asarray(targets, dtype=np.int64)
         self.on_open_links(tick, src[dst == self.id].tolist())
 
-    def on_open_links(self, tick: int, sources) -> None:
+    def on_open_links(self, tick: int, sources: Iterable[int]) -> None:
         """The agents this agent hears over links open in ``tick``."""
         self._topology[tick] = set(sources) & self._in_set
         for old in [t for t in self._topology if t < tick - 4]:

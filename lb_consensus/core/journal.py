@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 import sqlite3
+from typing import Any
 
 __all__ = ['Journal', 'JournalError']
 
@@ -45,7 +46,7 @@ class Journal:
             raise JournalError(f'{self.path}: cannot open the journal ({err})') from None
         self.commits = 0
 
-    def load(self) -> tuple[int, dict] | None:
+    def load(self) -> tuple[int, dict[str, Any]] | None:
         """(tick, snapshot) of the last commit, or None for a new journal."""
         try:
             row = self._db.execute('SELECT tick, snapshot FROM state WHERE id = 1').fetchone()
@@ -58,7 +59,7 @@ class Journal:
         except (TypeError, ValueError) as err:
             raise JournalError(f'{self.path}: corrupt snapshot ({err})') from None
 
-    def commit(self, tick: int, snapshot: dict) -> None:
+    def commit(self, tick: int, snapshot: dict[str, Any]) -> None:
         """Replace the snapshot; durable when this returns."""
         text = json.dumps(snapshot, separators=(',', ':'))
         self._db.execute('INSERT OR REPLACE INTO state (id, tick, snapshot) VALUES (1, ?, ?)',

@@ -27,18 +27,21 @@ Two realisations (``Protocol.mode``):
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
-from lb_consensus.core.scenario import ScenarioError, WEIGHT_RULES
+from lb_consensus.core.scenario import (NOISE_KINDS, NoiseKind, ScenarioError, WEIGHT_RULES,
+                                        WeightRule)
 
 __all__ = [
     'edge_weights', 'local_voting', 'local_voting_all', 'link_flows', 'net_flows',
     'fluid_work_imbalance', 'serve_fluid', 'noise', 'NOISE_KINDS',
 ]
 
-NOISE_KINDS = ('none', 'normal', 'uniform')
+# NOISE_KINDS: measurement.noise's values (defined with the NoiseKind Literal in core.scenario)
 
 
-def edge_weights(rule: str, p_source: np.ndarray, p_target: np.ndarray) -> np.ndarray:
+def edge_weights(rule: WeightRule, p_source: npt.ArrayLike, p_target: npt.ArrayLike
+                 ) -> np.ndarray:
     """b^{i,j} for links j -> i, from the productivities of source j and target i."""
     p_source = np.asarray(p_source, dtype=float)
     p_target = np.asarray(p_target, dtype=float)
@@ -52,8 +55,8 @@ def edge_weights(rule: str, p_source: np.ndarray, p_target: np.ndarray) -> np.nd
                         f'{", ".join(WEIGHT_RULES)}')
 
 
-def local_voting(alpha: float, b: np.ndarray, y_nb: np.ndarray, y_own: float,
-                 open_mask: np.ndarray | None = None) -> float:
+def local_voting(alpha: float, b: npt.ArrayLike, y_nb: npt.ArrayLike,
+                 y_own: float | np.ndarray, open_mask: npt.ArrayLike | None = None) -> float:
     """One agent's control u_i = alpha sum_j b_ij (y_ij - y_ii), in load units (Nat_7).
 
     ``b``, ``y_nb`` (and ``open_mask``, which links are open this tick) run over the
@@ -66,7 +69,7 @@ def local_voting(alpha: float, b: np.ndarray, y_nb: np.ndarray, y_own: float,
 
 
 def local_voting_all(alpha: float | np.ndarray, b: np.ndarray, y_nb: np.ndarray,
-                     y_own_target: np.ndarray, targets: np.ndarray, n: int,
+                     y_own_target: np.ndarray | float, targets: np.ndarray, n: int,
                      open_mask: np.ndarray | None = None) -> np.ndarray:
     """u for all agents at once: the same sum as ``local_voting``, over links grouped by target.
 
@@ -81,8 +84,8 @@ def local_voting_all(alpha: float | np.ndarray, b: np.ndarray, y_nb: np.ndarray,
         else alpha * _sum_by(terms, targets, n)
 
 
-def link_flows(alpha: float | np.ndarray, p_target: np.ndarray, b: np.ndarray,
-               y_nb: np.ndarray, y_own_target: np.ndarray,
+def link_flows(alpha: float | np.ndarray, p_target: np.ndarray | float, b: np.ndarray,
+               y_nb: np.ndarray, y_own_target: np.ndarray | float,
                open_mask: np.ndarray | None = None) -> np.ndarray:
     """Work to move on each link j -> i this tick (jobs mode): f = alpha p_i b (y_nb - y_own).
 
@@ -112,7 +115,8 @@ def serve_fluid(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q - served, served
 
 
-def noise(rng: np.random.Generator, kind: str, sigma: float, shape) -> np.ndarray | float:
+def noise(rng: np.random.Generator, kind: NoiseKind, sigma: float, shape: int | tuple[int, ...]
+          ) -> np.ndarray | float:
     """Centred measurement noise with standard deviation ``sigma`` (A2a)."""
     if kind == 'none' or sigma == 0.0:
         return 0.0

@@ -16,27 +16,50 @@ Conventions (used everywhere in the package):
 
 from __future__ import annotations
 
+from collections.abc import Set
 from dataclasses import dataclass, field, replace
 import functools
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args, Literal, overload, TypeVar
 
 import numpy as np
 import yaml
 
 __all__ = [
     'Agents', 'Arrivals', 'Links', 'Measurement', 'Protocol', 'Scenario', 'ScenarioError',
-    'StepSize', 'load_scenario', 'parse_scenario', 'WEIGHT_RULES', 'MODES',
+    'StepSize', 'load_scenario', 'parse_scenario', 'WEIGHT_RULES', 'MODES', 'NOISE_KINDS',
+    'STEP_KINDS', 'LINK_KINDS', 'ARRIVAL_KINDS', 'COMPLEXITY_KINDS', 'VARIANTS',
+    'NOISE_SAMPLING', 'Mode', 'WeightRule', 'NoiseKind', 'StepKind', 'LinkKind',
+    'ArrivalKind', 'ComplexityKind', 'Variant', 'NoiseSampling', 'ProductivityKind',
+    'PRODUCTIVITY_KINDS',
 ]
 
-WEIGHT_RULES = ('paper', 'unit', 'harmonic')
-MODES = ('paper', 'jobs')
-NOISE_KINDS = ('none', 'normal', 'uniform')
-STEP_KINDS = ('constant', 'decreasing')
-LINK_KINDS = ('list', 'ring_random')
-ARRIVAL_KINDS = ('none', 'initial', 'stream')
-COMPLEXITY_KINDS = ('exponential', 'fixed')
+# The closed vocabularies of the package: each Literal is the type, the tuple next to it
+# (its values, in this order) what the validators and the error messages use.
+Mode = Literal['paper', 'jobs']  # protocol.mode: fluid equations Nat_12, or whole jobs
+WeightRule = Literal['paper', 'unit', 'harmonic']  # protocol.weights: b^{ij}
+NoiseKind = Literal['none', 'normal', 'uniform']  # measurement.noise
+StepKind = Literal['constant', 'decreasing']  # protocol.step.kind
+LinkKind = Literal['list', 'ring_random']  # links.kind
+ArrivalKind = Literal['none', 'initial', 'stream']  # arrivals.kind
+ComplexityKind = Literal['exponential', 'fixed']  # arrivals.complexity.kind
+ProductivityKind = Literal['uniform']  # agents.productivity.kind (drawn productivities)
+Variant = Literal['printed', 'protocol']  # the theory's averaged generator (core.theory)
+NoiseSampling = Literal['auto', 'link', 'agent']  # the simulator's noise draws (core.sim)
+
+MODES: tuple[Mode, ...] = get_args(Mode)
+WEIGHT_RULES: tuple[WeightRule, ...] = get_args(WeightRule)
+NOISE_KINDS: tuple[NoiseKind, ...] = get_args(NoiseKind)
+STEP_KINDS: tuple[StepKind, ...] = get_args(StepKind)
+LINK_KINDS: tuple[LinkKind, ...] = get_args(LinkKind)
+ARRIVAL_KINDS: tuple[ArrivalKind, ...] = get_args(ArrivalKind)
+COMPLEXITY_KINDS: tuple[ComplexityKind, ...] = get_args(ComplexityKind)
+PRODUCTIVITY_KINDS: tuple[ProductivityKind, ...] = get_args(ProductivityKind)
+VARIANTS: tuple[Variant, ...] = get_args(Variant)
+NOISE_SAMPLING: tuple[NoiseSampling, ...] = get_args(NoiseSampling)
+
+_Choice = TypeVar('_Choice', bound=str)
 
 
 class ScenarioError(ValueError):
@@ -49,7 +72,8 @@ def _fail(path: str, value: Any, allowed: str) -> ScenarioError:
     return ScenarioError(f'{path}: {value!r} is not allowed; expected {allowed}')
 
 
-def _mapping(raw: Any, path: str, keys: set[str], required: set[str] = frozenset()) -> dict:
+def _mapping(raw: Any, path: str, keys: Set[str], required: Set[str] = frozenset()
+             ) -> dict[str, Any]:
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
@@ -74,7 +98,8 @@ def _number(raw: Any, path: str, *, low: float | None = None, high: float | None
     return float(raw)
 
 
-def _range_text(low, high, low_open, high_open) -> str:
+def _range_text(low: float | None, high: float | None, low_open: bool, high_open: bool
+                ) -> str:
     if low is None and high is None:
         return ''
     if high is None:
@@ -93,13 +118,15 @@ def _integer(raw: Any, path: str, *, low: int | None = None, high: int | None = 
     return raw
 
 
-def _choice(raw: Any, path: str, allowed: tuple[str, ...]) -> str:
-    if raw not in allowed:
-        raise _fail(path, raw, 'one of ' + ', '.join(allowed))
-    return raw
+def _choice(raw: Any, path: str, allowed: tuple[_Choice, ...]) -> _Choice:
+    """``raw`` if it is one of ``allowed`` (the values of a Literal), typed as that Literal."""
+    for value in allowed:
+        if raw == value:
+            return value
+    raise _fail(path, raw, 'one of ' + ', '.join(allowed))
 
 
-def _vector(raw: Any, path: str, n: int | None, **bounds) -> tuple[float, ...]:
+def _vector(raw: Any, path: str, n: int | None, **bounds: Any) -> tuple[float, ...]:
     if isinstance(raw, (int, float)) and not isinstance(raw, bool) and n is not None:
         return (_number(raw, path, **bounds),) * n
     if not isinstance(raw, (list, tuple)) or not raw:
@@ -146,7 +173,7 @@ class Links:
     ``extra_links / (n (n - 1) / 2)`` per tick.
     """
 
-    kind: str
+    kind: LinkKind
     sources: tuple[int, ...] = ()
     targets: tuple[int, ...] = ()
     probabilities: tuple[float, ...] = ()
@@ -178,16 +205,24 @@ class Links:
 class StepSize:
     """alpha_t: constant ``alpha``, or ``a / (t + b)`` (decreasing, the paper's 1/t study)."""
 
-    kind: str = 'constant'
+    kind: StepKind = 'constant'
     alpha: float = 0.1
     a: float = 1.0
     b: float = 1.0
 
+    @overload
+    def at(self, t: int) -> float: ...
+
+    @overload
+    def at(self, t: np.ndarray) -> np.ndarray: ...
+
     def at(self, t: int | np.ndarray) -> float | np.ndarray:
-        if self.kind == 'constant':
-            return self.alpha if np.isscalar(t) else np.full(np.shape(t), self.alpha)
-        return self.a / (np.asarray(t, dtype=float) + self.b) if not np.isscalar(t) \
-            else self.a / (t + self.b)
+        """alpha_t for a tick, or for an array of ticks (an array of the same shape)."""
+        if isinstance(t, np.ndarray):
+            if self.kind == 'constant':
+                return np.full(t.shape, self.alpha)
+            return self.a / (np.asarray(t, dtype=float) + self.b)
+        return self.alpha if self.kind == 'constant' else self.a / (t + self.b)
 
     def tau(self, ticks: int) -> np.ndarray:
         """tau_t = alpha_0 + ... + alpha_{t-1} for t = 0..ticks (the averaged model's time)."""
@@ -203,16 +238,16 @@ class StepSize:
 class Protocol:
     """The local voting protocol: weight rule, step size, and how it is realised (mode)."""
 
-    weights: str = 'paper'
+    weights: WeightRule = 'paper'
     step: StepSize = field(default_factory=StepSize)
-    mode: str = 'paper'
+    mode: Mode = 'paper'
 
 
 @dataclass(frozen=True)
 class Measurement:
     """Noise on own / neighbour queue measurements and the delay distribution p_k, k=0..d̄."""
 
-    noise: str = 'none'
+    noise: NoiseKind = 'none'
     sigma_own: float = 0.0
     sigma_neighbor: float = 0.0
     delay_probabilities: tuple[float, ...] = (1.0,)
@@ -233,12 +268,12 @@ class Arrivals:
     Targets: ``uniform`` over the agents, or a list of agent ids to pick uniformly from.
     """
 
-    kind: str = 'none'
+    kind: ArrivalKind = 'none'
     count: int = 0
     window: tuple[int, int] = (0, 0)
     mean_interarrival: float = 1.0
     targets: tuple[int, ...] | None = None
-    complexity: str = 'exponential'
+    complexity: ComplexityKind = 'exponential'
     complexity_mean: float = 1.0
 
 
@@ -260,7 +295,7 @@ class Scenario:
     def n(self) -> int:
         return self.agents.n
 
-    def with_changes(self, **changes) -> Scenario:
+    def with_changes(self, **changes: Any) -> Scenario:
         """A copy with top-level fields replaced (e.g. ``ticks=``, ``seed=``)."""
         return replace(self, **changes)
 
@@ -285,7 +320,7 @@ def _parse_agents(raw: Any, seed: int) -> Agents:
         # drawn once from the scenario's seed: {kind: uniform, low: .., high: ..}
         spec = _mapping(raw['productivity'], 'agents.productivity', {'kind', 'low', 'high'},
                         {'kind', 'low', 'high'})
-        _choice(spec['kind'], 'agents.productivity.kind', ('uniform',))
+        _choice(spec['kind'], 'agents.productivity.kind', PRODUCTIVITY_KINDS)
         low = _number(spec['low'], 'agents.productivity.low', low=0, low_open=True)
         high = _number(spec['high'], 'agents.productivity.high', low=low)
         drawn = np.random.default_rng([seed, PRODUCTIVITY_STREAM]).uniform(low, high, n)
