@@ -28,29 +28,204 @@ profile is not modelled).
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import get_args, Literal, TypedDict
 
 import numpy as np
 from scipy import integrate, sparse, special
 from scipy.sparse import csgraph
 
 from lb_consensus.core.protocol import edge_weights
-from lb_consensus.core.scenario import Scenario, ScenarioError, StepSize
+from lb_consensus.core.scenario import (Mode, Scenario, ScenarioError, StepKind, StepSize,
+                                        VARIANTS, Variant, WeightRule)
 
 __all__ = [
     'VARIANTS', 'KINDS', 'PAPER_SIX_NODE', 'link_probabilities', 'delay_probabilities',
     'delay_blocks', 'a_max', 'generator_blocks', 'collapsed_generator', 'discrete_matrix',
     'continuous_matrix', 'spectrum', 'consensus_values', 'initial_loads', 'mean_arrivals',
     'time_to_consensus', 'ticks_for_tau', 'step_condition', 'a3_check',
-    'averaged_trajectory', 'analyse',
+    'averaged_trajectory', 'analyse', 'Variant', 'TrajectoryKind', 'XStarName',
+    'Spectrum', 'ConsensusValues', 'StepCondition', 'A3Check', 'TheoryReport',
+    'StepReport', 'VariantReport', 'CollapsedReport', 'DiscreteReport', 'XStarReport',
+    'ConsensusTime', 'StepConditionReport', 'PaperSixNode', 'PaperSixNodeReport',
 ]
 
-VARIANTS = ('printed', 'protocol')
-KINDS = ('discrete', 'ode')
+# VARIANTS: the generators modelled, 'printed' and 'protocol' (the Variant Literal, defined
+# with the package's other vocabularies in core.scenario)
+TrajectoryKind = Literal['discrete', 'ode']  # averaged_trajectory's model
+KINDS: tuple[TrajectoryKind, ...] = get_args(TrajectoryKind)
+XStarName = Literal['mean_x0', 'lemma', 'work_conserving']  # the x* a T(eps) is taken for
+
+
+# -- the results, as typed dicts (the keys are those of lb-theory --json) ------------------
+
+class Spectrum(TypedDict):
+    """``spectrum``: eigenvalues (complex arrays, sorted) of K and of the collapsed generator."""
+
+    dimension: int  # n_bar = n (dmax + 1), or n for the collapsed fallback (see ``note``)
+    eigenvalues: np.ndarray
+    lambda2: complex | None  # None: no eigenvalue with |Re| above the tolerance
+    zero_eigenvalues: int
+    unstable_eigenvalues: int
+    collapsed_eigenvalues: np.ndarray
+    collapsed_lambda2: complex | None
+    alpha: float  # alpha_0
+    discrete_radius: float  # max |1 + alpha mu| over the nonzero eigenvalues mu of K
+    note: str  # '' or why the collapsed generator stands in for K
+
+
+class ConsensusValues(TypedDict):
+    """``consensus_values``: the x* candidates; ``lemma`` and the limit need null dim 1."""
+
+    mean_x0: float
+    work_conserving: float
+    null_dimension: int
+    lemma: float | None
+    limit: np.ndarray | None  # (n,) the averaged discrete model's limit
+    limit_is_consensus: bool | None
+    left_eigenvector: np.ndarray | None  # z, normalised to sum 1
+
+
+class StepCondition(TypedDict):
+    """``step_condition``: alpha < 1 / d_max, and with the generator's diagonal."""
+
+    alpha: float
+    d_max: float
+    bound: float  # 1 / d_max (inf when d_max = 0)
+    holds: bool
+    generator_d_max: float
+    generator_bound: float
+    generator_holds: bool
+
+
+class StepConditionReport(TypedDict):
+    """``StepCondition`` in the report: an infinite bound is None (JSON has no inf)."""
+
+    alpha: float | None
+    d_max: float | None
+    bound: float | None
+    holds: bool
+    generator_d_max: float | None
+    generator_bound: float | None
+    generator_holds: bool
+
+
+class A3Check(TypedDict):
+    """``a3_check``: a spanning tree of (N, E_max) and a nonzero A_max entry per link."""
+
+    spanning_tree: bool
+    root: int | None  # the smallest agent of the one source component
+    source_components: int
+    links: int
+    links_without_entry: int
+    holds: bool
+
+
+class ConsensusTime(TypedDict):
+    """One T(eps) entry of a variant: for one eps and one x*; None where lambda2 or x* is."""
+
+    eps: float
+    x_star: XStarName
+    x_star_value: float | None
+    T_tau: float | None  # NL_Teps, tau units
+    T_ticks: float | None  # tau / alpha (constant step only)
+    T_first_tick: int | None  # first tick t with tau_t >= T_tau
+    T33_tau: float | None  # T33-1's T(eps / 4)
+    T33_ticks: float | None
+    T33_first_tick: int | None
+
+
+class CollapsedReport(TypedDict):
+    """The collapsed n x n generator's eigenvalues, as [re, im] pairs."""
+
+    eigenvalues: list[list[float]]
+    lambda2: list[float] | None
+
+
+class DiscreteReport(TypedDict):
+    """The averaged discrete model's spectral radius at alpha_0."""
+
+    alpha: float
+    spectral_radius: float
+    converges: bool
+
+
+class XStarReport(TypedDict):
+    """``ConsensusValues`` in the report (JSON: the limit as a list, no left eigenvector)."""
+
+    mean_x0: float
+    lemma: float | None
+    work_conserving: float
+    null_dimension: int
+    limit: list[float] | None
+    limit_is_consensus: bool | None
+
+
+class VariantReport(TypedDict):
+    """One variant's part of ``analyse``: spectrum, x*, T(eps) entries, step condition."""
+
+    generator: str  # which generator, in words
+    dimension: int
+    eigenvalues: list[list[float]]  # [re, im] pairs, by decreasing real part
+    lambda2: list[float] | None
+    abs_re_lambda2: float | None
+    zero_eigenvalues: int
+    unstable_eigenvalues: int
+    collapsed: CollapsedReport
+    discrete: DiscreteReport
+    x_star: XStarReport
+    conserves_work: bool
+    consensus_is_equilibrium: bool
+    T: list[ConsensusTime]  # per eps, per x* (mean_x0, lemma, work_conserving)
+    step_condition: StepConditionReport
+    note: str
+
+
+class StepReport(TypedDict):
+    """The scenario's step size."""
+
+    kind: StepKind
+    alpha: float
+    a: float
+    b: float
+    max_alpha: float
+
+
+class PaperSixNode(TypedDict):
+    """The paper's printed six-node numbers (``PAPER_SIX_NODE``); T by eps."""
+
+    eigenvalues: list[list[float]]
+    abs_re_lambda2: float
+    T: dict[float, float]
+
+
+class PaperSixNodeReport(TypedDict):
+    """``PaperSixNode`` in the report: the T keys as strings (JSON object keys)."""
+
+    eigenvalues: list[list[float]]
+    abs_re_lambda2: float
+    T: dict[str, float]
+
+
+class TheoryReport(TypedDict):
+    """``analyse``: the scenario's numbers, A3 and one report per variant (lb-theory --json)."""
+
+    scenario: str
+    n: int
+    max_delay: int
+    delay_probabilities: list[float]
+    weights: WeightRule
+    mode: Mode
+    step: StepReport
+    eps: list[float]
+    initial_loads: list[float]
+    a3: A3Check
+    variants: dict[Variant, VariantReport]
+    paper_six_node: PaperSixNodeReport
+
 
 # The paper's printed numbers for the six-node case (Sec. IV-D): the eigenvalues of the
 # delay-extended 12 x 12 model, |Re lambda2| and T(eps) by NL_Teps (tau units).
-PAPER_SIX_NODE: dict[str, Any] = {
+PAPER_SIX_NODE: PaperSixNode = {
     'eigenvalues': [[0.0, 0.0], [-0.7737, 0.9522], [-0.7737, -0.9522], [-1.7281, 0.3929],
                     [-1.7281, -0.3929], [-10.5, 0.0], [-10.1419, 0.4882],
                     [-10.1419, -0.4882], [-9.6064, 0.2235], [-9.6064, -0.2235],
@@ -64,7 +239,7 @@ PAPER_SIX_NODE: dict[str, Any] = {
 MAX_DENSE = 6000
 
 
-def _check_variant(variant: str) -> str:
+def _check_variant(variant: str) -> Variant:
     if variant not in VARIANTS:
         raise ScenarioError(f'variant: {variant!r} is not allowed; expected one of '
                             f'{", ".join(VARIANTS)}')
@@ -100,21 +275,21 @@ def delay_probabilities(scenario: Scenario) -> np.ndarray:
     return pk
 
 
-def _weights(scenario: Scenario, variant: str) -> np.ndarray:
+def _weights(scenario: Scenario, variant: Variant) -> np.ndarray:
     """b^{ij} for every pair (dense); the printed variant always uses the paper's p_j / p_i."""
     p = np.asarray(scenario.agents.productivity, dtype=float)
     rule = 'paper' if variant == 'printed' else scenario.protocol.weights
     return edge_weights(rule, p[None, :], p[:, None])
 
 
-def delay_blocks(scenario: Scenario, *, variant: str = 'protocol') -> np.ndarray:
+def delay_blocks(scenario: Scenario, *, variant: Variant = 'protocol') -> np.ndarray:
     """The blocks A_k[i, j] = P(j -> i) p_k^{ij} b^{ij} of A_max, shape (dmax + 1, n, n)."""
     _check_variant(variant)
     prob = link_probabilities(scenario)
     return delay_probabilities(scenario) * (prob * _weights(scenario, variant))[None]
 
 
-def a_max(scenario: Scenario, *, variant: str = 'protocol') -> np.ndarray:
+def a_max(scenario: Scenario, *, variant: Variant = 'protocol') -> np.ndarray:
     """The paper's A_max with the delay extension: a^{i, j + k n}, shape (n, n (dmax + 1)).
 
     (The paper's matrix is n_bar x n_bar with zero rows for the fictitious agents; only the
@@ -124,7 +299,7 @@ def a_max(scenario: Scenario, *, variant: str = 'protocol') -> np.ndarray:
     return np.concatenate(list(blocks), axis=1)
 
 
-def generator_blocks(scenario: Scenario, *, variant: str = 'protocol') -> np.ndarray:
+def generator_blocks(scenario: Scenario, *, variant: Variant = 'protocol') -> np.ndarray:
     """G_k (shape (dmax + 1, n, n)): dx_t/dtau = sum_k G_k x_{t-k}, the averaged load dynamics.
 
     printed: G_0 = A_0 - diag(sum_j P(j -> i)); protocol/paper: G_0 = A_0 - diag(sum a^{ij})
@@ -149,12 +324,12 @@ def generator_blocks(scenario: Scenario, *, variant: str = 'protocol') -> np.nda
     return gen
 
 
-def collapsed_generator(scenario: Scenario, *, variant: str = 'protocol') -> np.ndarray:
+def collapsed_generator(scenario: Scenario, *, variant: Variant = 'protocol') -> np.ndarray:
     """sum_k G_k: the n x n generator with the delays averaged out (the ODE e2 / R)."""
     return generator_blocks(scenario, variant=variant).sum(axis=0)
 
 
-def _first_row(scenario: Scenario, variant: str) -> np.ndarray:
+def _first_row(scenario: Scenario, variant: Variant) -> np.ndarray:
     return np.concatenate(list(generator_blocks(scenario, variant=variant)), axis=1)
 
 
@@ -169,7 +344,7 @@ def _shift(n: int, dmax: int) -> np.ndarray:
 
 
 def discrete_matrix(scenario: Scenario, alpha: float | None = None, *,
-                    variant: str = 'protocol') -> np.ndarray:
+                    variant: Variant = 'protocol') -> np.ndarray:
     """M(alpha) = U + alpha [G; 0]: one tick of the averaged discrete model Z_{t+1} = M Z_t.
 
     ``alpha`` defaults to the step's largest value (alpha_0; the constant alpha).
@@ -182,7 +357,7 @@ def discrete_matrix(scenario: Scenario, alpha: float | None = None, *,
 
 
 def continuous_matrix(scenario: Scenario, alpha: float | None = None, *,
-                      variant: str = 'protocol') -> np.ndarray:
+                      variant: Variant = 'protocol') -> np.ndarray:
     """K = (M(alpha) - I) / alpha: the continuous-time matrix (for dmax = 0 simply -L = G_0)."""
     alpha = scenario.protocol.step.max_alpha if alpha is None else float(alpha)
     n, dmax = scenario.n, scenario.measurement.max_delay
@@ -218,7 +393,7 @@ def _lambda2(values: np.ndarray, tol: float) -> complex | None:
     return complex(near[np.argmax(near.imag)])
 
 
-def spectrum(scenario: Scenario, *, variant: str = 'protocol') -> dict[str, Any]:
+def spectrum(scenario: Scenario, *, variant: Variant = 'protocol') -> Spectrum:
     """Eigenvalues of K and of the collapsed generator, lambda2, and the discrete radius.
 
     lambda2: the eigenvalue closest to the imaginary axis with |Re| > tol, where
@@ -303,8 +478,8 @@ def _null_vectors(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     return vh[-1], u[:, -1], int(np.sum(s <= tol))
 
 
-def consensus_values(scenario: Scenario, *, variant: str = 'protocol',
-                     x0: np.ndarray | None = None) -> dict[str, Any]:
+def consensus_values(scenario: Scenario, *, variant: Variant = 'protocol',
+                     x0: np.ndarray | None = None) -> ConsensusValues:
     """x* candidates and the limit of the averaged discrete model (no service, no arrivals).
 
     - ``mean_x0``: the mean of the initial loads (average consensus; what the paper's T uses);
@@ -320,7 +495,7 @@ def consensus_values(scenario: Scenario, *, variant: str = 'protocol',
     x0 = initial_loads(scenario) if x0 is None else np.asarray(x0, dtype=float)
     gen = generator_blocks(scenario, variant=variant)
     right, left, null_dim = _null_vectors(gen.sum(axis=0))
-    out: dict[str, Any] = {
+    out: ConsensusValues = {
         'mean_x0': float(x0.mean()),
         'work_conserving': float((p * x0).sum() / p.sum()),
         'null_dimension': null_dim,
@@ -392,7 +567,7 @@ def ticks_for_tau(step: StepSize, tau: float) -> tuple[float | None, int | None]
 
 # -- conditions -----------------------------------------------------------------------------
 
-def step_condition(scenario: Scenario, *, variant: str = 'protocol') -> dict[str, Any]:
+def step_condition(scenario: Scenario, *, variant: Variant = 'protocol') -> StepCondition:
     """alpha < 1 / d_max with d_max = max_i sum_j a_max^{ij} (eq. Nat_dmax, all delay columns).
 
     Also the same test with the generator's own diagonal (``generator_d_max`` = max_i
@@ -412,7 +587,7 @@ def step_condition(scenario: Scenario, *, variant: str = 'protocol') -> dict[str
     }
 
 
-def a3_check(scenario: Scenario) -> dict[str, Any]:
+def a3_check(scenario: Scenario) -> A3Check:
     """A3: (N, E_max) has a spanning tree and every E_max link has a nonzero A_max entry.
 
     A spanning tree exists iff exactly one strongly connected component has no link coming
@@ -449,7 +624,7 @@ def a3_check(scenario: Scenario) -> dict[str, Any]:
 # -- averaged trajectories ------------------------------------------------------------------
 
 def averaged_trajectory(scenario: Scenario, ticks: int | None = None, *,
-                        kind: str = 'discrete', variant: str = 'protocol',
+                        kind: TrajectoryKind = 'discrete', variant: Variant = 'protocol',
                         service: bool = True, arrivals: bool = True,
                         method: str = 'RK45') -> np.ndarray:
     """The loads of the averaged model at ticks 0..ticks, shape (ticks + 1, n).
@@ -522,11 +697,41 @@ def _complex_pair(value: complex | None) -> list[float] | None:
 
 
 def _finite(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
+    """``value``, or None when it is infinite (JSON has no inf)."""
+    return value if math.isfinite(value) else None
 
 
-def _variant_report(scenario: Scenario, variant: str, eps: tuple[float, ...],
-                    x0: np.ndarray) -> dict[str, Any]:
+def _tau_ticks(step: StepSize, tau: float) -> tuple[float, float | None, int | None]:
+    """(tau, tau / alpha, the first tick with tau_t >= tau): a T in tau units and in ticks."""
+    exact, first = ticks_for_tau(step, tau)
+    return tau, exact, first
+
+
+def _consensus_time(step: StepSize, lam2: complex | None, x0: np.ndarray, eps: float,
+                    name: XStarName, star: float | None) -> ConsensusTime:
+    """T(eps) and T33's T(eps / 4) for one x*; all None without lambda2 or without x*."""
+    t: tuple[float | None, float | None, int | None] = (None, None, None)
+    t33 = t
+    if lam2 is not None and star is not None:
+        t = _tau_ticks(step, time_to_consensus(lam2.real, x0, star, eps))
+        t33 = _tau_ticks(step, time_to_consensus(lam2.real, x0, star, eps, quarter=True))
+    return {'eps': float(eps), 'x_star': name, 'x_star_value': star,
+            'T_tau': t[0], 'T_ticks': t[1], 'T_first_tick': t[2],
+            'T33_tau': t33[0], 'T33_ticks': t33[1], 'T33_first_tick': t33[2]}
+
+
+def _step_report(cond: StepCondition) -> StepConditionReport:
+    """The step condition for JSON: infinite bounds become None."""
+    return {'alpha': _finite(cond['alpha']), 'd_max': _finite(cond['d_max']),
+            'bound': _finite(cond['bound']), 'holds': cond['holds'],
+            'generator_d_max': _finite(cond['generator_d_max']),
+            'generator_bound': _finite(cond['generator_bound']),
+            'generator_holds': cond['generator_holds']}
+
+
+def _variant_report(scenario: Scenario, variant: Variant, eps: tuple[float, ...],
+                    x0: np.ndarray) -> VariantReport:
+    """One variant's numbers: spectrum, x* candidates, T(eps) per eps and x*, step condition."""
     spec = spectrum(scenario, variant=variant)
     cons = consensus_values(scenario, variant=variant, x0=x0)
     coll = collapsed_generator(scenario, variant=variant)
@@ -534,24 +739,11 @@ def _variant_report(scenario: Scenario, variant: str, eps: tuple[float, ...],
     scale = max(1.0, float(np.abs(coll).max()))
     lam2 = spec['lambda2']
     # the x* the paper's T uses (printed: mean x0) and the one the Lemma gives
-    stars = {'mean_x0': cons['mean_x0'], 'lemma': cons['lemma'],
-             'work_conserving': cons['work_conserving']}
-    times = []
-    for e in eps:
-        for name, star in stars.items():
-            entry: dict[str, Any] = {'eps': float(e), 'x_star': name, 'x_star_value': star}
-            for key, quarter in (('T', False), ('T33', True)):
-                if lam2 is None or star is None:
-                    entry.update({f'{key}_tau': None, f'{key}_ticks': None,
-                                  f'{key}_first_tick': None})
-                    continue
-                tau = time_to_consensus(lam2.real, x0, star, e, quarter=quarter)
-                exact, first = ticks_for_tau(scenario.protocol.step, tau)
-                entry.update({f'{key}_tau': tau, f'{key}_ticks': exact,
-                              f'{key}_first_tick': first})
-            times.append(entry)
-    step = step_condition(scenario, variant=variant)
-    step = {k: (_finite(v) if isinstance(v, float) else v) for k, v in step.items()}
+    stars: dict[XStarName, float | None] = {
+        'mean_x0': cons['mean_x0'], 'lemma': cons['lemma'],
+        'work_conserving': cons['work_conserving']}
+    times = [_consensus_time(scenario.protocol.step, lam2, x0, e, name, star)
+             for e in eps for name, star in stars.items()]
     limit = cons['limit']
     return {
         'generator': ('printed R: off-diagonal P b (b = p_j / p_i), diagonal -sum_j P'
@@ -581,13 +773,13 @@ def _variant_report(scenario: Scenario, variant: str, eps: tuple[float, ...],
         'conserves_work': bool(np.abs(p @ coll).max() <= 1e-9 * scale * p.max()),
         'consensus_is_equilibrium': bool(np.abs(coll.sum(axis=1)).max() <= 1e-9 * scale),
         'T': times,
-        'step_condition': step,
+        'step_condition': _step_report(step_condition(scenario, variant=variant)),
         'note': spec['note'],
     }
 
 
 def analyse(scenario: Scenario, eps: tuple[float, ...] | list[float] = (0.1, 1.0), *,
-            variants: tuple[str, ...] = VARIANTS) -> dict[str, Any]:
+            variants: tuple[Variant, ...] = VARIANTS) -> TheoryReport:
     """Everything above for the scenario and each variant, as a JSON-serialisable dict."""
     eps = tuple(float(e) for e in eps)
     for e in eps:
