@@ -40,25 +40,32 @@ were balanced, which is what the protocol chases). Then
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 import json
 from pathlib import Path
 import sys
 import time
-from typing import Any
+from typing import Any, Literal, TYPE_CHECKING, TypedDict
 
 import numpy as np
+import numpy.typing as npt
 
 from lb_consensus.core import protocol
-from lb_consensus.core.scenario import MODES, Scenario, ScenarioError
+from lb_consensus.core.scenario import (Mode, MODES, NOISE_SAMPLING, NoiseSampling, Scenario,
+                                        ScenarioError)
 from lb_consensus.core.workload import generate_jobs, initial_jobs, Jobs
 
+if TYPE_CHECKING:
+    from lb_consensus.core.jobs import JobQueues
+
 __all__ = [
-    'SimResult', 'reference_fluid', 'simulate', 'NOISE_SAMPLING',
+    'SimResult', 'reference_fluid', 'simulate', 'NOISE_SAMPLING', 'NoiseSampling',
+    'SimSummary', 'SimExtra', 'Sojourn', 'SimTheory', 'TheoryFit',
 ]
 
 PROTOCOL_STREAM = 0  # stream of links, delays and noise
-NOISE_SAMPLING = ('auto', 'link', 'agent')
+# NOISE_SAMPLING: 'auto', 'link', 'agent' (the NoiseSampling Literal, in core.scenario)
 
 
 # -- random draws: exact categorical variables from random bits -----------------------------
@@ -205,7 +212,8 @@ class _Group:
 class _Network:
     """Link arrays of E_max for R replicas and the per-tick draws of the random network."""
 
-    def __init__(self, scenario: Scenario, replicas: int, *, noise_sampling: str) -> None:
+    def __init__(self, scenario: Scenario, replicas: int, *,
+                 noise_sampling: NoiseSampling) -> None:
         n = scenario.n
         self.n, self.R, self.N = n, replicas, n * replicas
         self.rule = scenario.protocol.weights
@@ -275,9 +283,11 @@ class _Network:
         self.b_fixed = np.tile(b, self.R)
         self.invp_src_fixed = np.tile(self.invp[self.src], self.R)
         self.c_fixed = self.b_fixed * self.invp_src_fixed
-        self.s1_fixed = np.bincount(self.dst_fixed, weights=self.b_fixed, minlength=self.N)
-        self.s2_fixed = np.bincount(self.dst_fixed, weights=self.c_fixed ** 2,
-                                    minlength=self.N)
+        # (np.ndarray: numpy's stub types a weighted bincount as integers; it is float64)
+        self.s1_fixed: np.ndarray = np.bincount(self.dst_fixed, weights=self.b_fixed,
+                                                minlength=self.N)
+        self.s2_fixed: np.ndarray = np.bincount(self.dst_fixed, weights=self.c_fixed ** 2,
+                                                minlength=self.N)
 
     def draw(self, rng: np.random.Generator) -> _Draws:
         """One tick's draws, always in the same order (so the same seed, the same run)."""
@@ -285,31 +295,14 @@ class _Network:
         open_fixed = None
         if not self.all_open:
             open_fixed = _categorical(rng, self.open_cum, R * self.Ef) == 0
-        pair_a = pair_b = None
+        ab: np.ndarray | None = None
+        pair_a: np.ndarray | None = None
+        pair_b: np.ndarray | None = None
         if K:
-            n = self.n
-            # one draw per pair: a uniform, b uniform among the other n - 1 agents, so
-            # (a, b) is uniform over ordered pairs of distinct agents
-            ab = np.empty((3, R, K), dtype=np.int64)  # rows a, b, a
-            a, b = ab[0], ab[1]
-            if n <= 1 << 15:  # 16-bit draws; a + offset < 2^16 and wraps below n
-                a16 = _small_ints(rng, n, R * K).reshape(R, K)
-                b16 = _small_ints(rng, n - 1, R * K).reshape(R, K)
-                b16 += np.uint16(1)
-                b16 += a16
-                np.minimum(b16, b16 - np.uint16(n), out=b16)  # b - n wraps above b if b < n
-                np.add(a16, self.offs, out=a)
-                np.add(b16, self.offs, out=b)
-            else:
-                a[...] = rng.integers(0, n, (R, K))
-                np.add(a, rng.integers(1, n, (R, K)), out=b)
-                b -= n * (b >= n)
-                a += self.offs
-                b += self.offs
-            ab[2] = a
-            ab = ab.reshape(-1)  # [a..., b..., a...]: [:2M] targets, [M:] sources
+            ab = self._draw_pairs(rng)  # [a..., b..., a...]: [:2M] targets, [M:] sources
             pair_a, pair_b = ab[:R * K], ab[R * K:2 * R * K]
-        delay_f = delay_x = None
+        delay_f: np.ndarray | None = None
+        delay_x: np.ndarray | None = None
         if self.D > 1 and self.delay_half:  # delays 0/1 with probability 1/2: one bit each
             bits = _random_bits(rng, R * self.Ef + 2 * R * K)
             delay_f = bits[:R * self.Ef]
@@ -319,7 +312,9 @@ class _Network:
             delay_f = _categorical(rng, self.delay_cum_fixed, R * self.Ef)
             if K:
                 delay_x = _categorical(rng, self.delay_cum_extra, 2 * R * K)
-        noise_own = noise_f = noise_x = 0.0
+        noise_own: np.ndarray | float = 0.0
+        noise_f: np.ndarray | float = 0.0
+        noise_x: np.ndarray | float = 0.0
         noise_agent = None
         if self.noisy and self.aggregate:
             noise_agent = _standard_normal(rng, N)
@@ -329,17 +324,44 @@ class _Network:
             if K:
                 noise_x = protocol.noise(rng, self.noise_kind, self.sigma_nb, 2 * R * K)
         return _Draws(open_fixed, pair_a, pair_b, delay_f, delay_x, noise_own, noise_f,
-                      noise_x, noise_agent, ab if K else None)
+                      noise_x, noise_agent, ab)
 
-    def _fixed(self, delay, open_mask, noise) -> _Group:
+    def _draw_pairs(self, rng: np.random.Generator) -> np.ndarray:
+        """The R * K random pairs (a, b) of a tick, flat agent indices [a..., b..., a...].
+
+        One draw per pair: a uniform, b uniform among the other n - 1 agents, so (a, b) is
+        uniform over ordered pairs of distinct agents.
+        """
+        R, K, n = self.R, self.K, self.n
+        ab = np.empty((3, R, K), dtype=np.int64)  # rows a, b, a
+        a, b = ab[0], ab[1]
+        if n <= 1 << 15:  # 16-bit draws; a + offset < 2^16 and wraps below n
+            a16 = _small_ints(rng, n, R * K).reshape(R, K)
+            b16 = _small_ints(rng, n - 1, R * K).reshape(R, K)
+            b16 += np.uint16(1)
+            b16 += a16
+            np.minimum(b16, b16 - np.uint16(n), out=b16)  # b - n wraps above b if b < n
+            np.add(a16, self.offs, out=a)
+            np.add(b16, self.offs, out=b)
+        else:
+            a[...] = rng.integers(0, n, (R, K))
+            np.add(a, rng.integers(1, n, (R, K)), out=b)
+            b -= n * (b >= n)
+            a += self.offs
+            b += self.offs
+        ab[2] = a
+        return ab.reshape(-1)
+
+    def _fixed(self, delay: np.ndarray | None, open_mask: np.ndarray | None,
+               noise: np.ndarray | float) -> _Group:
         return _Group(self.src_fixed, self.dst_fixed, self.b_fixed, self.invp_src_fixed,
                       delay, noise, open_mask)
 
     def groups(self, draws: _Draws) -> list[_Group]:
         """This tick's link groups: the fixed links, then the extra links b -> a, a -> b."""
         out = [self._fixed(draws.delay_fixed, draws.open_fixed, draws.noise_fixed)]
-        if draws.pair_a is not None:
-            a, b = draws.pair_a, draws.pair_b
+        a, b = draws.pair_a, draws.pair_b
+        if a is not None and b is not None:
             m = len(a)
             pa, pb = self.p_flat[a], self.p_flat[b]
             ia, ib = self.invp_flat[a], self.invp_flat[b]
@@ -348,7 +370,7 @@ class _Network:
             if dx is not None:
                 d1, d2 = dx[:m], dx[m:]
             n1 = n2 = nx
-            if np.ndim(nx):
+            if isinstance(nx, np.ndarray):
                 n1, n2 = nx[:m], nx[m:]
             out.append(_Group(b, a, protocol.edge_weights(self.rule, pb, pa), ib, d1, n1,
                               None))
@@ -413,22 +435,22 @@ class _Network:
         (slot order, see ``__init__``); the extra links' two directions are one scatter
         per sum over the (2M,) targets ``[a..., b...]``.
         """
-        N = self.N
-        flat = hist.reshape(-1)
         noisy = draws.noise_agent is not None
         # fixed links
         if draws.delay_fixed is None:
             qf = hist[0][self.src_fixed]
         else:
-            index = np.multiply(draws.delay_fixed, N, dtype=np.int64)
+            index = np.multiply(draws.delay_fixed, self.N, dtype=np.int64)
             index += self.src_fixed
-            qf = flat[index]
+            qf = hist.reshape(-1)[index]
         open_f = draws.open_fixed
+        s2: np.ndarray | None = None  # S2 (only with noise)
         if open_f is None:
             qf *= self.c_fixed
             total = self._sum_fixed(qf)
             s1 = self.s1_fixed.copy()
-            s2 = self.s2_fixed.copy() if noisy else None
+            if noisy:
+                s2 = self.s2_fixed.copy()
         else:
             cf = self.c_fixed * open_f
             qf *= cf
@@ -437,35 +459,11 @@ class _Network:
             if noisy:
                 cf *= cf
                 s2 = self._sum_fixed(cf)
-        # extra links: link e runs src2[e] -> dst2[e], dst2 = [a, b], src2 = [b, a]
-        if draws.pair_a is not None:
-            M = len(draws.pair_a)
-            dst2, src2 = draws.pair_ab[:2 * M], draws.pair_ab[M:]
-            psrc = self.p_flat[src2]
-            if self.rule == 'harmonic':  # b = 2 p_j / (p_i + p_j), c = b / p_j symmetric
-                c = psrc[:M] + psrc[M:]
-                np.divide(2.0, c, out=c)
-                cw = np.concatenate((c, c))
-                bw = cw * psrc
-            else:
-                pdst = psrc.reshape(2, M)[::-1].reshape(-1)
-                bw = protocol.edge_weights(self.rule, psrc, pdst)
-                cw = bw / psrc
-            if draws.delay_extra is None:
-                qx = hist[0][src2]
-            else:
-                index = np.multiply(draws.delay_extra, N, dtype=np.int64)
-                index += src2
-                qx = flat[index]
-            qx *= cw
-            total += np.bincount(dst2, weights=qx, minlength=N)
-            s1 += np.bincount(dst2, weights=bw, minlength=N)
-            if noisy:
-                cw *= cw
-                s2 += np.bincount(dst2, weights=cw, minlength=N)
+        if draws.pair_ab is not None:
+            self._add_extra_links(draws.pair_ab, draws.delay_extra, hist, total, s1, s2)
         x1 = s1 * x
         total -= x1
-        if noisy:
+        if s2 is not None and draws.noise_agent is not None:
             s1 *= self.invp_flat
             s1 *= s1
             s1 *= self.sigma_own ** 2
@@ -477,15 +475,124 @@ class _Network:
         total *= alpha
         return total
 
+    def _add_extra_links(self, pair_ab: np.ndarray, delay: np.ndarray | None,
+                         hist: np.ndarray, total: np.ndarray, s1: np.ndarray,
+                         s2: np.ndarray | None) -> None:
+        """Add the random extra links' terms to T, S1 (and S2, with noise), in place.
+
+        Link e runs src2[e] -> dst2[e], dst2 = [a, b], src2 = [b, a]: both directions of
+        the M pairs from the (3M,) ``pair_ab`` = [a..., b..., a...].
+        """
+        N = self.N
+        M = len(pair_ab) // 3
+        dst2, src2 = pair_ab[:2 * M], pair_ab[M:]
+        psrc = self.p_flat[src2]
+        if self.rule == 'harmonic':  # b = 2 p_j / (p_i + p_j), c = b / p_j symmetric
+            c = psrc[:M] + psrc[M:]
+            np.divide(2.0, c, out=c)
+            cw = np.concatenate((c, c))
+            bw = cw * psrc
+        else:
+            pdst = psrc.reshape(2, M)[::-1].reshape(-1)
+            bw = protocol.edge_weights(self.rule, psrc, pdst)
+            cw = bw / psrc
+        if delay is None:
+            qx = hist[0][src2]
+        else:
+            index = np.multiply(delay, N, dtype=np.int64)
+            index += src2
+            qx = hist.reshape(-1)[index]
+        qx *= cw
+        total += np.bincount(dst2, weights=qx, minlength=N)
+        s1 += np.bincount(dst2, weights=bw, minlength=N)
+        if s2 is not None:
+            cw *= cw
+            s2 += np.bincount(dst2, weights=cw, minlength=N)
+
 
 # -- results ------------------------------------------------------------------------------
+#
+# The summary's optional keys are in ``total=False`` classes rather than NotRequired[...]:
+# with ``from __future__ import annotations`` Python 3.11 cannot see NotRequired in a string
+# annotation, and the TypedDict's __optional_keys__ would be wrong at run time.
+
+class Sojourn(TypedDict):
+    """Sojourn times (completion - arrival, ticks) of the jobs completed, all replicas."""
+
+    completed: int
+    mean: float
+    median: float
+    p95: float
+    max: float
+
+
+class TheoryFit(TypedDict):
+    """The run against the averaged model: mean square distance per tick, its max and end."""
+
+    mse_max: float
+    mse_final: float
+    mse_max_per_agent: float
+
+
+class SimTheory(TheoryFit):
+    """``TheoryFit`` with the arrays behind it (saved in sim.npz, not in the summary)."""
+
+    mse: np.ndarray  # (T+1,) replica mean of ||x(t) - reference(t)||^2
+    trajectory: np.ndarray  # (T+1, n) the averaged model's loads (the reference)
+
+
+class SimExtra(TypedDict, total=False):
+    """Mode-specific facts of a run (the summary's last keys)."""
+
+    noise_sampling: Literal['link', 'agent']  # how the noise was drawn
+    workers: int  # fluid: processes for the replica blocks
+    replica_blocks: int  # fluid: blocks of BLOCK replicas (one random stream each)
+    arriving_jobs: int  # jobs: jobs that arrived in ticks 0..T
+    initial_jobs: int  # jobs: jobs the initial queues were split into
+
+
+class _SimSummaryRequired(TypedDict):
+    """The keys every summary has."""
+
+    scenario: str
+    mode: Mode
+    redistribution: bool
+    seed: int
+    agents: int
+    ticks: int
+    replicas: int
+    jobs: int
+    makespan: float | int | None  # one replica: its tick; several: the mean; None: unfinished
+    makespan_finished_replicas: int
+    wall_s: float
+    agent_ticks_per_s: float | None
+    final_err: float
+    final_max_dev: float
+    peak_max_dev: float
+    mean_max_dev: float
+    final_xbar: float
+    initial_work: float
+    arrived_work: float
+    served_work: float
+    final_queued_work: float
+    work_created: float
+    work_clipped: float
+
+
+class SimSummary(_SimSummaryRequired, SimExtra, total=False):
+    """``SimResult.summary()`` (summary.json, lb-sim --json): replica means at the end."""
+
+    final_jobs_in_queue: float  # jobs mode
+    sojourn: Sojourn  # jobs mode, when some job completed
+    theory: TheoryFit  # with the theory comparison (redistribution on)
+
 
 @dataclass
 class SimResult:
     """A simulation's records, metrics and summary; ``save`` writes npz + summary.json."""
 
     scenario: Scenario
-    mode: str
+    mode: Mode
     redistribution: bool
     replicas: int
     ticks: int
@@ -496,16 +603,16 @@ class SimResult:
     makespan: np.ndarray  # (R,) first tick all queues are empty after all arrivals; -1: never
     jobs: int  # jobs that arrived within the run (jobs mode: initial-queue jobs included)
     wall_s: float
-    sojourn: dict[str, float] | None = None
-    theory: dict[str, Any] | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
-    engines: list[Any] = field(default_factory=list, repr=False)  # jobs mode: JobQueues
+    sojourn: Sojourn | None = None
+    theory: SimTheory | None = None
+    extra: SimExtra = field(default_factory=SimExtra)
+    engines: list[JobQueues] = field(default_factory=list, repr=False)  # jobs mode
 
     @property
     def seed(self) -> int:
         return self.scenario.seed
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> SimSummary:
         """The run in numbers (replica means where there are replicas)."""
         m = self.metrics
         fin = {k: float(np.mean(v[-1])) for k, v in m.items() if v.ndim == 2}
@@ -517,7 +624,7 @@ class SimResult:
             makespan = int(self.makespan[0])
         else:
             makespan = float(done.mean())
-        out = {
+        out: SimSummary = {
             'scenario': self.scenario.name, 'mode': self.mode,
             'redistribution': self.redistribution, 'seed': self.seed,
             'agents': self.scenario.n, 'ticks': self.ticks, 'replicas': self.replicas,
@@ -540,7 +647,9 @@ class SimResult:
         if self.sojourn is not None:
             out['sojourn'] = self.sojourn
         if self.theory is not None:
-            out['theory'] = {k: v for k, v in self.theory.items() if np.ndim(v) == 0}
+            th = self.theory
+            out['theory'] = {'mse_max': th['mse_max'], 'mse_final': th['mse_final'],
+                             'mse_max_per_agent': th['mse_max_per_agent']}
         out.update(self.extra)
         return out
 
@@ -548,10 +657,11 @@ class SimResult:
         """Write ``sim.npz`` (record_ticks, loads, queues, metric_*) and ``summary.json``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        arrays = {'record_ticks': self.record_ticks, 'loads': self.loads,
-                  'queues': self.queues, 'makespan': self.makespan}
+        # Any: numpy's stub checks **kwds against savez_compressed's allow_pickle: bool too
+        arrays: dict[str, Any] = {'record_ticks': self.record_ticks, 'loads': self.loads,
+                                  'queues': self.queues, 'makespan': self.makespan}
         arrays.update({f'metric_{k}': v for k, v in self.metrics.items()})
-        if self.theory is not None and 'mse' in self.theory:
+        if self.theory is not None:
             arrays['theory_mse'] = self.theory['mse']
             arrays['theory_trajectory'] = self.theory['trajectory']
         np.savez_compressed(out / 'sim.npz', **arrays)
@@ -592,11 +702,11 @@ class _Progress:
 
 # -- the simulator ------------------------------------------------------------------------
 
-def simulate(scenario: Scenario, *, mode: str | None = None, replicas: int = 1,
+def simulate(scenario: Scenario, *, mode: Mode | None = None, replicas: int = 1,
              ticks: int | None = None, redistribution: bool = True, record_every: int = 1,
-             progress: bool = False, noise_sampling: str = 'auto',
+             progress: bool = False, noise_sampling: NoiseSampling = 'auto',
              theory: bool = True, workers: int = 1,
-             record_dtype: type = np.float32) -> SimResult:
+             record_dtype: npt.DTypeLike = np.float32) -> SimResult:
     """Run the stochastic discrete system for ``ticks`` ticks and ``replicas`` replicas.
 
     ``mode``: ``'paper'`` (fluid, eq. Nat_12) or ``'jobs'`` (whole jobs, exact
@@ -651,7 +761,8 @@ class _Metrics:
              'clipped', 'total_work')
 
     def __init__(self, ticks: int, R: int, *, extra: tuple[str, ...] = ()) -> None:
-        self.a = {k: np.zeros((ticks + 1, R)) for k in self.NAMES + extra}
+        self.a: dict[str, np.ndarray] = {k: np.zeros((ticks + 1, R))
+                                         for k in self.NAMES + extra}
 
     def record(self, t: int, q: np.ndarray, psum: float, x: np.ndarray,
                arrived: np.ndarray, served: np.ndarray, created: np.ndarray,
@@ -676,7 +787,7 @@ class _Metrics:
         a['total_work'][t] = qs + served - arrived
 
 
-def _theory_reference(scenario: Scenario, ticks: int) -> np.ndarray | None:
+def _theory_reference(scenario: Scenario, ticks: int) -> np.ndarray:
     """The averaged model's loads (ticks+1, n)."""
     from lb_consensus.core.theory import averaged_trajectory
 
@@ -711,32 +822,66 @@ def _shared_jobs(scenario: Scenario) -> Jobs:
     return jobs
 
 
+class _FluidTask(TypedDict):
+    """The arguments of one replica block (``_fluid_block``), as sent to a worker."""
+
+    scenario: Scenario
+    block: int
+    replicas: int
+    ticks: int
+    redistribution: bool
+    record_every: int
+    noise_sampling: NoiseSampling
+    ref: np.ndarray | None
+    record_dtype: npt.DTypeLike
+
+
+class _FluidPart(TypedDict):
+    """What one replica block returns (its replicas along axis 1 / 0 of the arrays)."""
+
+    metrics: dict[str, np.ndarray]
+    loads: np.ndarray
+    queues: np.ndarray
+    makespan: np.ndarray
+    mse_sum: np.ndarray  # (T+1,) sum over the block of ||x - ref||^2 (0 without ref)
+    record_ticks: np.ndarray
+    jobs: int
+    noise_sampling: Literal['link', 'agent']
+
+
+def _theory_fit(ref: np.ndarray, mse: np.ndarray, n: int) -> SimTheory:
+    """The comparison with the averaged model from the replica-mean square distance."""
+    return {'mse': mse, 'trajectory': ref, 'mse_max': float(mse.max()),
+            'mse_final': float(mse[-1]), 'mse_max_per_agent': float(mse.max() / n)}
+
+
 def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
-                    record_every: int, progress: bool, noise_sampling: str,
-                    theory: bool, workers: int, record_dtype: type) -> SimResult:
+                    record_every: int, progress: bool, noise_sampling: NoiseSampling,
+                    theory: bool, workers: int, record_dtype: npt.DTypeLike) -> SimResult:
     start = time.perf_counter()
     _JOBS_CACHE.clear()
     _shared_jobs(scenario)
     ref = _theory_reference(scenario, ticks) if theory and redistribution else None
     sizes = _blocks(replicas)
-    tasks = [dict(scenario=scenario, block=b, replicas=r, ticks=ticks,
-                  redistribution=redistribution, record_every=record_every,
-                  noise_sampling=noise_sampling, ref=ref, record_dtype=record_dtype)
+    tasks = [_FluidTask(scenario=scenario, block=b, replicas=r, ticks=ticks,
+                        redistribution=redistribution, record_every=record_every,
+                        noise_sampling=noise_sampling, ref=ref, record_dtype=record_dtype)
              for b, r in enumerate(sizes)]
     bar = _Progress(ticks * len(tasks), enabled=progress, label=f'{scenario.name} paper')
+    parts: list[_FluidPart] = []
     if workers > 1 and len(tasks) > 1:
         import multiprocessing as mp
         method = 'fork' if 'fork' in mp.get_all_start_methods() else 'spawn'
         with mp.get_context(method).Pool(min(workers, len(tasks))) as pool:
-            parts = []
             for part in pool.imap(_fluid_block_task, tasks):
                 parts.append(part)
                 bar.update(ticks * len(parts))
     else:
-        parts = []
         for b, task in enumerate(tasks):
-            parts.append(_fluid_block(**task, tick_done=lambda t, b=b: bar.update(
-                b * ticks + t)))
+            def tick_done(t: int, done: int = b * ticks) -> None:
+                bar.update(done + t)
+
+            parts.append(_fluid_block(**task, tick_done=tick_done))
     bar.close()
     _JOBS_CACHE.clear()
     wall = time.perf_counter() - start
@@ -744,10 +889,10 @@ def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribu
                for k in parts[0]['metrics']}
     theory_out = None
     if ref is not None:
-        mse = sum(p['mse_sum'] for p in parts) / replicas
-        theory_out = {'mse': mse, 'trajectory': ref, 'mse_max': float(mse.max()),
-                      'mse_final': float(mse[-1]),
-                      'mse_max_per_agent': float(mse.max() / scenario.n)}
+        mse_sum = np.zeros(ticks + 1)
+        for p in parts:  # in block order, as sum() did: 0 + a_0 + a_1 + ...
+            mse_sum += p['mse_sum']
+        theory_out = _theory_fit(ref, mse_sum / replicas, scenario.n)
     return SimResult(
         scenario=scenario, mode='paper', redistribution=redistribution, replicas=replicas,
         ticks=ticks, record_ticks=parts[0]['record_ticks'],
@@ -783,14 +928,14 @@ def _tune_malloc() -> None:
         pass
 
 
-def _fluid_block_task(task: dict[str, Any]) -> dict[str, Any]:
+def _fluid_block_task(task: _FluidTask) -> _FluidPart:
     return _fluid_block(**task)
 
 
 def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
-                 redistribution: bool, record_every: int, noise_sampling: str,
-                 ref: np.ndarray | None, record_dtype: type = np.float32,
-                 tick_done=None) -> dict[str, Any]:
+                 redistribution: bool, record_every: int, noise_sampling: NoiseSampling,
+                 ref: np.ndarray | None, record_dtype: npt.DTypeLike = np.float32,
+                 tick_done: Callable[[int], None] | None = None) -> _FluidPart:
     """One block of R fluid replicas for all ticks (flat state, index r * n + i)."""
     _tune_malloc()
     n, R = scenario.n, replicas
@@ -809,11 +954,11 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
     created = np.zeros(R)
     clipped = np.zeros(R)
     rec = _record_ticks(ticks, record_every)
-    loads = np.zeros((len(rec), R, n), dtype=record_dtype)
-    queues = np.zeros((len(rec), R, n), dtype=record_dtype)
+    loads: np.ndarray = np.zeros((len(rec), R, n), dtype=record_dtype)
+    queues: np.ndarray = np.zeros((len(rec), R, n), dtype=record_dtype)
     metrics = _Metrics(ticks, R)
     makespan = np.full(R, -1, dtype=np.int64)
-    mse_sum = np.zeros(ticks + 1) if ref is not None else None
+    mse_sum = np.zeros(ticks + 1)
 
     def observe(t: int, x: np.ndarray, k: int) -> int:
         x2, q2 = x.reshape(R, n), q.reshape(R, n)
@@ -822,7 +967,7 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
             loads[k] = x2
             queues[k] = q2
             k += 1
-        if mse_sum is not None:
+        if ref is not None:
             d = x2 - ref[t][None, :]
             mse_sum[t] = float(np.einsum('ij,ij->', d, d))
         if t >= last_arrival and np.any(makespan < 0):
@@ -872,7 +1017,7 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
 
 def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
                    record_every: int, progress: bool, theory: bool,
-                   record_dtype: type = np.float32) -> SimResult:
+                   record_dtype: npt.DTypeLike = np.float32) -> SimResult:
     """Whole jobs in FIFO queues (``jobs.JobQueues``), replicas one after another.
 
     Replica r draws its links, delays and noise from its own stream (``_block_rng(r)``);
@@ -883,45 +1028,74 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
     agent serves p_i (jobs finished in tick t complete at tick t + 1, the first tick they
     are gone), then the arrivals of tick t + 1 join.
     """
-    from lb_consensus.core.jobs import JobQueues
-
     start = time.perf_counter()
-    n, R = scenario.n, replicas
-    jobs = generate_jobs(scenario)
-    init = initial_jobs(scenario)
-    bounds, _ = jobs.work_by_tick(ticks, n)
-    last_arrival = int(jobs.ticks[-1]) if jobs.count else 0
-    total_jobs = init.count + jobs.count
-    rec = _record_ticks(ticks, record_every)
-    loads = np.zeros((len(rec), R, n), dtype=record_dtype)
-    queues = np.zeros((len(rec), R, n), dtype=record_dtype)
-    metrics = _Metrics(ticks, R, extra=('jobs_in_queue', 'jobs_arrived', 'jobs_completed',
-                                        'jobs_moved', 'work_moved'))
-    makespan = np.full(R, -1, dtype=np.int64)
-    ref = _theory_reference(scenario, ticks) if theory and redistribution else None
-    mse_sum = np.zeros(ticks + 1) if ref is not None else None
-    step = scenario.protocol.step
-    profile = scenario.agents.productivity_start is not None
-    bar = _Progress(ticks * R, enabled=progress, label=f'{scenario.name} jobs')
-    engines = []
-    sojourn_all = []
-    for r in range(R):
-        net = _Network(scenario, 1, noise_sampling='link')
-        rng = _block_rng(scenario, r)
-        eng = JobQueues(n, capacity=max(total_jobs, 16))
+    run = _JobsRun(scenario, replicas=replicas, ticks=ticks, redistribution=redistribution,
+                   record_every=record_every, progress=progress, theory=theory,
+                   record_dtype=record_dtype)
+    for r in range(replicas):
+        run.replica(r)
+    run.bar.close()
+    return run.result(time.perf_counter() - start)
+
+
+class _JobsRun:
+    """A jobs-mode run: the jobs every replica gets, and the records all replicas fill."""
+
+    EXTRA = ('jobs_in_queue', 'jobs_arrived', 'jobs_completed', 'jobs_moved', 'work_moved')
+
+    def __init__(self, scenario: Scenario, *, replicas: int, ticks: int,
+                 redistribution: bool, record_every: int, progress: bool, theory: bool,
+                 record_dtype: npt.DTypeLike) -> None:
+        n, R = scenario.n, replicas
+        self.scenario, self.replicas, self.ticks = scenario, R, ticks
+        self.redistribution = redistribution
+        self.jobs = generate_jobs(scenario)
+        self.init = initial_jobs(scenario)
+        self.bounds, _ = self.jobs.work_by_tick(ticks, n)
+        self.last_arrival = int(self.jobs.ticks[-1]) if self.jobs.count else 0
+        self.total_jobs = self.init.count + self.jobs.count
+        self.rec = _record_ticks(ticks, record_every)
+        self.loads: np.ndarray = np.zeros((len(self.rec), R, n), dtype=record_dtype)
+        self.queues: np.ndarray = np.zeros((len(self.rec), R, n), dtype=record_dtype)
+        self.metrics = _Metrics(ticks, R, extra=self.EXTRA)
+        self.makespan = np.full(R, -1, dtype=np.int64)
+        self.ref = _theory_reference(scenario, ticks) if theory and redistribution else None
+        self.mse_sum = np.zeros(ticks + 1)  # sum over replicas of ||x - ref||^2 (with ref)
+        self.bar = _Progress(ticks * R, enabled=progress, label=f'{scenario.name} jobs')
+        self.engines: list[JobQueues] = []
+        self.sojourn: list[np.ndarray] = []
+
+    def _engine(self) -> JobQueues:
+        """A replica's queues at tick 0: the initial jobs, then the arrivals of tick 0."""
+        from lb_consensus.core.jobs import JobQueues
+
+        jobs, init, hi0 = self.jobs, self.init, self.bounds[1]
+        eng = JobQueues(self.scenario.n, capacity=max(self.total_jobs, 16))
         if init.count:
             eng.add(init.agents, init.ids, init.complexities, 0)
-        hi0 = bounds[1]
         if hi0:
             eng.add(jobs.agents[:hi0], init.count + np.arange(hi0), jobs.complexities[:hi0],
                     jobs.ticks[:hi0])
-        arrived = float(jobs.complexities[:hi0].sum())
+        return eng
+
+    def replica(self, r: int) -> None:
+        """Run replica r for all ticks, recording its metrics, loads and queues."""
+        scenario, ticks, jobs, init, bounds = (self.scenario, self.ticks, self.jobs,
+                                               self.init, self.bounds)
+        net = _Network(scenario, 1, noise_sampling='link')
+        rng = _block_rng(scenario, r)
+        eng = self._engine()
+        arrived = float(jobs.complexities[:bounds[1]].sum())
         moved_jobs = 0
         moved_work = 0.0
         q = eng.queued_work()
         hist = np.repeat(q[None, :], net.D, axis=0)
         k = 0
-        a = metrics.a
+        metrics, a, rec, loads, queues = (self.metrics, self.metrics.a, self.rec, self.loads,
+                                          self.queues)
+        ref, mse_sum, bar = self.ref, self.mse_sum, self.bar
+        step = scenario.protocol.step
+        profile = scenario.agents.productivity_start is not None
         for t in range(ticks + 1):
             # observe q(t)
             x = q * net.invp_flat
@@ -937,7 +1111,7 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
                 loads[k, r] = x
                 queues[k, r] = q
                 k += 1
-            if mse_sum is not None:
+            if ref is not None:
                 d = x - ref[t]
                 mse_sum[t] += float(d @ d)
             if t == ticks:
@@ -945,29 +1119,10 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
             if profile:
                 net.set_productivity(scenario.agents.productivity_at(t))
                 x = q * net.invp_flat
-            if redistribution:
-                draws = net.draw(rng)
-                alpha = float(step.at(t))
-                own = draws.noise_own
-                x_own = x if np.ndim(own) == 0 else (hist[0] + own) * net.invp_flat
-                src, dst, amt = [], [], []
-                for g in net.groups(draws):
-                    y_nb, y_own = net.measured(g, hist, x_own)
-                    f = protocol.link_flows(alpha, net.p_flat[g.dst], g.b, y_nb, y_own,
-                                            g.open)
-                    give = f > 0  # source j -> target i; negative: i -> j
-                    src.append(np.where(give, g.src, g.dst))
-                    dst.append(np.where(give, g.dst, g.src))
-                    amt.append(np.abs(f))
-                src_a, dst_a, amt_a = (np.concatenate(v) for v in (src, dst, amt))
-                keep = amt_a > 0
-                if keep.any():
-                    # unbiased stochastic rounding of the last job: the moved work
-                    # follows the fluid flow on average (the averaged model's premise)
-                    mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t,
-                                      round_up=rng.random(int(keep.sum())))
-                    moved_jobs += mv.total_count
-                    moved_work += mv.total_work
+            if self.redistribution:
+                count, work = _transfer_jobs(net, eng, rng, hist, x, t, float(step.at(t)))
+                moved_jobs += count
+                moved_work += work
             eng.serve(net.p, t + 1)
             lo, hi = bounds[t + 1], bounds[t + 2]
             if hi > lo:
@@ -981,35 +1136,74 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
             if profile:
                 net.set_productivity(scenario.agents.productivity_at(t + 1))
             bar.update(r * ticks + t + 1)
-        if eng.all_done and eng.makespan() >= last_arrival:
-            makespan[r] = max(eng.makespan(), 0)
-        elif total_jobs == 0:
-            makespan[r] = 0
-        sojourn_all.append(eng.jobs().sojourn_times())
-        engines.append(eng)
-    bar.close()
-    wall = time.perf_counter() - start
-    so = np.concatenate(sojourn_all) if sojourn_all else np.zeros(0)
-    sojourn = None
-    if so.size:
-        sojourn = {'completed': int(so.size), 'mean': float(so.mean()),
-                   'median': float(np.median(so)), 'p95': float(np.percentile(so, 95)),
-                   'max': float(so.max())}
-    theory_out = None
-    if ref is not None:
-        mse = mse_sum / R
-        theory_out = {'mse': mse, 'trajectory': ref, 'mse_max': float(mse.max()),
-                      'mse_final': float(mse[-1]), 'mse_max_per_agent': float(mse.max() / n)}
-    return SimResult(scenario=scenario, mode='jobs', redistribution=redistribution,
-                     replicas=R, ticks=ticks, record_ticks=rec, loads=loads, queues=queues,
-                     metrics=metrics.a, makespan=makespan,
-                     jobs=init.count + int(bounds[ticks + 1]), wall_s=wall,
-                     sojourn=sojourn, theory=theory_out, engines=engines,
-                     extra={'noise_sampling': 'link', 'arriving_jobs': int(bounds[ticks + 1]),
-                            'initial_jobs': init.count})
+        self._finish(r, eng)
+
+    def _finish(self, r: int, eng: JobQueues) -> None:
+        """Replica r's makespan and sojourn times; keep its engine."""
+        if eng.all_done and eng.makespan() >= self.last_arrival:
+            self.makespan[r] = max(eng.makespan(), 0)
+        elif self.total_jobs == 0:
+            self.makespan[r] = 0
+        self.sojourn.append(eng.jobs().sojourn_times())
+        self.engines.append(eng)
+
+    def result(self, wall: float) -> SimResult:
+        """The run's result (sojourn statistics over all replicas' completed jobs)."""
+        so = np.concatenate(self.sojourn) if self.sojourn else np.zeros(0)
+        sojourn: Sojourn | None = None
+        if so.size:
+            sojourn = {'completed': int(so.size), 'mean': float(so.mean()),
+                       'median': float(np.median(so)), 'p95': float(np.percentile(so, 95)),
+                       'max': float(so.max())}
+        theory_out = None
+        if self.ref is not None:
+            theory_out = _theory_fit(self.ref, self.mse_sum / self.replicas, self.scenario.n)
+        arriving = int(self.bounds[self.ticks + 1])
+        return SimResult(scenario=self.scenario, mode='jobs',
+                         redistribution=self.redistribution, replicas=self.replicas,
+                         ticks=self.ticks, record_ticks=self.rec, loads=self.loads,
+                         queues=self.queues, metrics=self.metrics.a, makespan=self.makespan,
+                         jobs=self.init.count + arriving, wall_s=wall, sojourn=sojourn,
+                         theory=theory_out, engines=self.engines,
+                         extra={'noise_sampling': 'link', 'arriving_jobs': arriving,
+                                'initial_jobs': self.init.count})
+
+
+def _transfer_jobs(net: _Network, eng: JobQueues, rng: np.random.Generator,
+                   hist: np.ndarray, x: np.ndarray, t: int, alpha: float
+                   ) -> tuple[int, float]:
+    """One tick's transfers of one replica: (jobs, work) moved along the open links.
+
+    Each open link's flow ``protocol.link_flows`` is oriented from the giving to the taking
+    end; all links move their jobs in one ``transfer`` call, the last job of each rounded
+    up at random (unbiased: the moved work follows the fluid flow on average, the averaged
+    model's premise).
+    """
+    draws = net.draw(rng)
+    own = draws.noise_own
+    x_own = x if np.ndim(own) == 0 else (hist[0] + own) * net.invp_flat
+    src, dst, amt = [], [], []
+    for g in net.groups(draws):
+        y_nb, y_own = net.measured(g, hist, x_own)
+        f = protocol.link_flows(alpha, net.p_flat[g.dst], g.b, y_nb, y_own, g.open)
+        give = f > 0  # source j -> target i; negative: i -> j
+        src.append(np.where(give, g.src, g.dst))
+        dst.append(np.where(give, g.dst, g.src))
+        amt.append(np.abs(f))
+    src_a, dst_a, amt_a = (np.concatenate(v) for v in (src, dst, amt))
+    keep = amt_a > 0
+    if not keep.any():
+        return 0, 0.0
+    mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t,
+                      round_up=rng.random(int(keep.sum())))
+    return mv.total_count, mv.total_work
 
 
 # -- the reference: one Python loop per agent ---------------------------------------------
+
+# a link group as Python lists: in-links per agent, sources, weights, delays, noise, open
+_ListGroup = tuple[list[list[int]], list[int], list[float], list[int], list[float],
+                   list[bool] | None]
 
 def reference_fluid(scenario: Scenario, *, ticks: int | None = None, replicas: int = 1,
                     redistribution: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -1041,10 +1235,11 @@ def reference_fluid(scenario: Scenario, *, ticks: int | None = None, replicas: i
         if redistribution:
             draws = net.draw(rng)
             alpha = float(step.at(t))
-            own = draws.noise_own
-            own = [0.0] * N if np.ndim(own) == 0 else own.tolist()
+            noise_own = draws.noise_own
+            own: list[float] = (noise_own.tolist() if isinstance(noise_own, np.ndarray)
+                                else [0.0] * N)
             # each group's in-links per agent, as Python lists
-            groups = []
+            groups: list[_ListGroup] = []
             for g in net.groups(draws):
                 m = len(g.src)
                 into: list[list[int]] = [[] for _ in range(N)]
@@ -1053,7 +1248,7 @@ def reference_fluid(scenario: Scenario, *, ticks: int | None = None, replicas: i
                 groups.append((
                     into, g.src.tolist(), g.b.tolist(),
                     [0] * m if g.delay is None else g.delay.tolist(),
-                    [0.0] * m if np.ndim(g.noise) == 0 else g.noise.tolist(),
+                    g.noise.tolist() if isinstance(g.noise, np.ndarray) else [0.0] * m,
                     None if g.open is None else g.open.tolist()))
             new_q = list(q)
             for i in range(N):
