@@ -40,6 +40,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ['JobQueues', 'Served', 'Moved', 'Ledger', 'JobTable', 'ConservationError']
 
@@ -135,8 +136,8 @@ class JobTable:
         return self.completion_ticks[m] - self.arrival_ticks[m]
 
 
-def _as_1d(x: object, dtype: type, name: str) -> np.ndarray:
-    a = np.asarray(x, dtype=dtype)
+def _as_1d(x: object, dtype: npt.DTypeLike, name: str) -> np.ndarray:
+    a: np.ndarray = np.asarray(x, dtype=dtype)
     if a.ndim == 0:
         a = a.reshape(1)
     if a.ndim != 1:
@@ -150,6 +151,99 @@ def _distinct(ids: np.ndarray) -> bool:
         return True
     s = np.sort(ids)
     return bool(np.all(s[1:] != s[:-1]))
+
+
+@dataclass
+class _TailScan:
+    """The jobs ``JobQueues.take`` selected, step by step, before it unlinks them."""
+
+    links: list[np.ndarray] = field(default_factory=list)  # the link taking each job
+    slots: list[np.ndarray] = field(default_factory=list)  # the job's slot
+    steps: list[np.ndarray] = field(default_factory=list)  # the step (later: older job)
+    ended_src: list[np.ndarray] = field(default_factory=list)  # sources done scanning
+    ended_cursor: list[np.ndarray] = field(default_factory=list)  # their new tails
+
+
+class _QueueWalk:
+    """``JobQueues.check``'s walk of the queues from their heads along ``next``.
+
+    Keeps the slots met and their agents, counts the prev pointers that disagree, and notes
+    a broken list (a cycle, a next pointer past the ``k`` jobs arrived, a tail that does
+    not end its list) in ``errors``; ``broken`` stops the walk.
+    """
+
+    def __init__(self, k: int, nxt: np.ndarray, prv: np.ndarray, tail: np.ndarray,
+                 errors: list[str]) -> None:
+        self.k, self.nxt, self.prv, self.tail = k, nxt, prv, tail
+        self.errors = errors
+        self.slots: list[np.ndarray] = []
+        self.agents: list[np.ndarray] = []
+        self.walked = 0
+        self.heads_bad = 0
+        self.broken = False
+
+    def in_step(self, cur: np.ndarray, agents: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All queues one job per numpy step while more than 4 are left.
+
+        ``cur``: each queue's current slot (its head at first). Returns the queues left
+        (current slots, agents, the slots before them) for ``one_by_one``.
+        """
+        nxt, prv, k = self.nxt, self.prv, self.k
+        back = np.full(cur.size, -1, _I64)
+        while cur.size > 4:
+            if np.any(prv[cur] != back):
+                self.heads_bad += 1
+            self.slots.append(cur)
+            self.agents.append(agents)
+            self.walked += cur.size
+            if self.walked > k:
+                self.errors.append('a queue has a cycle')
+                self.broken = True
+                break
+            nx = nxt[cur]
+            end = nx < 0
+            if end.any() and np.any(self.tail[agents[end]] != cur[end]):
+                self.errors.append('a tail does not end its list')
+            live = ~end
+            if np.any(nx[live] >= k):
+                self.errors.append('a next pointer points past the jobs arrived')
+                self.broken = True
+                break
+            back = cur[live]
+            cur = nx[live]
+            agents = agents[live]
+        return cur, agents, back
+
+    def one_by_one(self, cur: np.ndarray, agents: np.ndarray, back: np.ndarray) -> None:
+        """The last few (long) queues in plain Python, one job at a time."""
+        k = self.k
+        nl = self.nxt[:k].tolist()
+        pl = self.prv[:k].tolist()
+        tails = self.tail.tolist()
+        for ag, c, b in zip(agents.tolist(), cur.tolist(), back.tolist()):
+            out = []
+            while not self.broken:
+                if pl[c] != b:
+                    self.heads_bad += 1
+                out.append(c)
+                self.walked += 1
+                if self.walked > k:
+                    self.errors.append('a queue has a cycle')
+                    self.broken = True
+                nx = nl[c]
+                if nx < 0:
+                    if tails[ag] != c:
+                        self.errors.append('a tail does not end its list')
+                    break
+                if nx >= k:
+                    self.errors.append('a next pointer points past the jobs arrived')
+                    self.broken = True
+                b, c = c, nx
+            self.slots.append(np.asarray(out, _I64))
+            self.agents.append(np.full(len(out), ag, _I64))
+            if self.broken:
+                break
 
 
 class JobQueues:
@@ -371,6 +465,20 @@ class JobQueues:
         amount left after the jobs that fit; the next link from that source goes on behind
         it. The expected work moved is then the amount while movable jobs last.
         """
+        src, amt, ru = self._take_args(sources, amounts, round_up)
+        nl = src.size
+        scan = _TailScan()
+        if nl:
+            self._scan_tails(scan, src, amt, ru, tick)
+        if not scan.slots:
+            z = np.zeros(0, _I64)
+            return Moved(src, np.zeros(nl, _I64), np.zeros(nl), np.zeros(nl + 1, _I64), z,
+                         np.zeros(0), z.copy(), _slots=z.copy())
+        return self._detach(src, scan, tick)
+
+    def _take_args(self, sources: object, amounts: object, round_up: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``take``'s arguments checked: (sources, amounts, round_up or None)."""
         src = self._agents(sources, 'sources')
         amt = _as_1d(amounts, float, 'amounts')
         nl = src.size
@@ -378,87 +486,95 @@ class JobQueues:
             raise ValueError(f'take: {nl} sources but {amt.size} amounts')
         if nl and not np.all(amt >= 0):   # also rejects NaN
             raise ValueError('amounts: expected >= 0 (orient negative flows by swapping)')
-        ru = None
-        if round_up is not None:
-            ru = np.asarray(round_up, dtype=float)
-            if ru.shape != (nl,):
-                raise ValueError(f'round_up: expected shape ({nl},) (one uniform per link), '
-                                 f'got {ru.shape}')
-            if nl and not np.all((ru >= 0) & (ru < 1)):   # also rejects NaN and inf
-                raise ValueError('round_up: expected finite uniforms in [0, 1)')
-        rec_link: list[np.ndarray] = []
-        rec_slot: list[np.ndarray] = []
-        rec_step: list[np.ndarray] = []
-        fin_src: list[np.ndarray] = []
-        fin_cur: list[np.ndarray] = []
-        if nl:
-            order = np.argsort(src, kind='stable')
-            ss = src[order]
-            start = np.empty(nl, bool)
-            start[0] = True
-            np.not_equal(ss[1:], ss[:-1], out=start[1:])
-            g_ptr = np.flatnonzero(start)
-            g_end = np.append(g_ptr[1:], nl)
-            g_src = ss[g_ptr]
-            ok = self._count[g_src] >= 2
-            g_ptr, g_end, g_src = g_ptr[ok], g_end[ok], g_src[ok]
-            amt_sorted = amt[order]
-            ru_sorted = None if ru is None else ru[order]
-            budget = amt_sorted[g_ptr]
-            cursor = self._tail[g_src]
-            hd = self._head[g_src]
-            cx, prev, mv = self._cx, self._prev, self._mv
-            step = 0
-            while g_ptr.size:
-                cur = cursor
-                c = cx[cur]
-                movable = cur != hd
-                if tick is not None:
-                    movable &= mv[cur] != tick
-                fit = movable & (c <= budget)
-                adv = ~fit                 # this link is done: go on to the next one
-                take = fit
-                if ru_sorted is not None:  # take the job that does not fit w.p. budget / c
-                    cand = np.flatnonzero(movable & adv)
-                    if cand.size:
-                        up = cand[ru_sorted[g_ptr[cand]] < budget[cand] / c[cand]]
-                        if up.size:
-                            take = fit.copy()
-                            take[up] = True
-                if take.any():
-                    ti = np.flatnonzero(take)
-                    tc = cur[ti]
-                    rec_link.append(order[g_ptr[ti]])
-                    rec_slot.append(tc)
-                    rec_step.append(np.full(ti.size, step, _I64))
-                    budget[ti] -= c[ti]
-                    cursor[ti] = prev[tc]
-                g_ptr[adv] += 1
-                dead = adv & (~movable | (g_ptr >= g_end))
-                nxt_link = adv & ~dead
-                budget[nxt_link] = amt_sorted[g_ptr[nxt_link]]
-                if dead.any():
-                    fin_src.append(g_src[dead])
-                    fin_cur.append(cursor[dead])
-                    live = ~dead
-                    g_ptr, g_end, g_src = g_ptr[live], g_end[live], g_src[live]
-                    budget, cursor, hd = budget[live], cursor[live], hd[live]
-                step += 1
-        if not rec_slot:
-            z = np.zeros(0, _I64)
-            return Moved(src, np.zeros(nl, _I64), np.zeros(nl), np.zeros(nl + 1, _I64), z,
-                         np.zeros(0), z.copy(), _slots=z.copy())
-        links = np.concatenate(rec_link)
-        slots = np.concatenate(rec_slot)
-        steps = np.concatenate(rec_step)
+        if round_up is None:
+            return src, amt, None
+        ru = np.asarray(round_up, dtype=float)
+        if ru.shape != (nl,):
+            raise ValueError(f'round_up: expected shape ({nl},) (one uniform per link), '
+                             f'got {ru.shape}')
+        if nl and not np.all((ru >= 0) & (ru < 1)):   # also rejects NaN and inf
+            raise ValueError('round_up: expected finite uniforms in [0, 1)')
+        return src, amt, ru
+
+    def _scan_tails(self, scan: _TailScan, src: np.ndarray, amt: np.ndarray,
+                    ru: np.ndarray | None, tick: int | None) -> None:
+        """Select the jobs ``take`` moves, into ``scan``; the queues are not changed yet.
+
+        The links are grouped by source (stable, so in index order within a source); each
+        step every live group looks at its cursor job (from the tail towards the head):
+        it is taken if it fits the current link's budget (or is rounded up), otherwise the
+        group goes on to its next link; a group ends at the head, a job moved this tick, or
+        when its links run out, and its cursor becomes the source's new tail.
+        """
+        nl = src.size
+        order = np.argsort(src, kind='stable')
+        ss = src[order]
+        start = np.empty(nl, bool)
+        start[0] = True
+        np.not_equal(ss[1:], ss[:-1], out=start[1:])
+        g_ptr = np.flatnonzero(start)
+        g_end = np.append(g_ptr[1:], nl)
+        g_src = ss[g_ptr]
+        ok = self._count[g_src] >= 2
+        g_ptr, g_end, g_src = g_ptr[ok], g_end[ok], g_src[ok]
+        amt_sorted = amt[order]
+        ru_sorted = None if ru is None else ru[order]
+        budget = amt_sorted[g_ptr]
+        cursor = self._tail[g_src]
+        hd = self._head[g_src]
+        cx, prev, mv = self._cx, self._prev, self._mv
+        step = 0
+        while g_ptr.size:
+            cur = cursor
+            c = cx[cur]
+            movable = cur != hd
+            if tick is not None:
+                movable &= mv[cur] != tick
+            fit = movable & (c <= budget)
+            adv = ~fit                 # this link is done: go on to the next one
+            take = fit
+            if ru_sorted is not None:  # take the job that does not fit w.p. budget / c
+                cand = np.flatnonzero(movable & adv)
+                if cand.size:
+                    up = cand[ru_sorted[g_ptr[cand]] < budget[cand] / c[cand]]
+                    if up.size:
+                        take = fit.copy()
+                        take[up] = True
+            if take.any():
+                ti = np.flatnonzero(take)
+                tc = cur[ti]
+                scan.links.append(order[g_ptr[ti]])
+                scan.slots.append(tc)
+                scan.steps.append(np.full(ti.size, step, _I64))
+                budget[ti] -= c[ti]
+                cursor[ti] = prev[tc]
+            g_ptr[adv] += 1
+            dead = adv & (~movable | (g_ptr >= g_end))
+            nxt_link = adv & ~dead
+            budget[nxt_link] = amt_sorted[g_ptr[nxt_link]]
+            if dead.any():
+                scan.ended_src.append(g_src[dead])
+                scan.ended_cursor.append(cursor[dead])
+                live = ~dead
+                g_ptr, g_end, g_src = g_ptr[live], g_end[live], g_src[live]
+                budget, cursor, hd = budget[live], cursor[live], hd[live]
+            step += 1
+
+    def _detach(self, src: np.ndarray, scan: _TailScan, tick: int | None) -> Moved:
+        """Unlink the jobs ``scan`` selected from their queues: they are in flight now."""
+        nl = src.size
+        links = np.concatenate(scan.links)
+        slots = np.concatenate(scan.slots)
+        steps = np.concatenate(scan.steps)
         o = np.lexsort((-steps, links))     # by link, oldest job first
         links = links[o]
         slots = slots[o]
         w = self._cx[slots]
         count = np.bincount(links, minlength=nl)
-        work = np.bincount(links, weights=w, minlength=nl)
-        fs = np.concatenate(fin_src)
-        fc = np.concatenate(fin_cur)
+        # (np.ndarray: numpy's stub types a weighted bincount as integers; it is float64)
+        work: np.ndarray = np.bincount(links, weights=w, minlength=nl)
+        fs = np.concatenate(scan.ended_src)
+        fc = np.concatenate(scan.ended_cursor)
         self._tail[fs] = fc
         self._next[fc] = -1
         js = src[links]
@@ -569,7 +685,7 @@ class JobQueues:
 
     def queue(self, agent: int) -> np.ndarray:
         """Ids of agent's queued jobs, head first (walks the list: for tests and small use)."""
-        out = []
+        out: list[int] = []
         s = int(self._head[agent])
         nxt = self._next
         while s >= 0 and len(out) <= self._size:
@@ -620,87 +736,58 @@ class JobQueues:
         ``rtol`` of the work arrived, queued + in flight + departed + served == arrived.
         Returns the ledger when all holds. Costs O(jobs + longest queue numpy steps).
         """
-        k = self._size
-        n = self.n
+        k, n = self._size, self.n
         errors: list[str] = []
-        nxt, prv, rem, cx = self._next, self._prev, self._rem, self._cx
-        visits = np.zeros(k, _I64)
-        q_count = np.zeros(n, _I64)
-        q_work = np.zeros(n)
-        seen_slots: list[np.ndarray] = []
-        seen_agents: list[np.ndarray] = []
+        slots, agents = self._walk_queues(errors)
+        visits = np.bincount(slots, minlength=k)
+        q_count = np.bincount(agents, minlength=n)
+        # (np.ndarray: numpy's stub types a weighted bincount as integers; it is float64)
+        q_work: np.ndarray = np.bincount(agents, weights=self._rem[slots], minlength=n)
+        done = self._done[:k] >= 0
+        fly = self._fly[:k]
+        gone = self._gone[:k]
+        self._check_places(visits, q_count, done, fly, gone, errors)
+        tol = rtol * max(float(self._cx[:k].sum()), 1.0)
+        self._check_work(visits > 0, q_work, done, fly, gone, tol, errors)
+        ledger = self.ledger()
+        if abs(ledger.work_balance) > tol:
+            errors.append(f'work balance off by {ledger.work_balance!r}')
+        if ledger.arrived_count != (ledger.queued_count + ledger.in_flight_count
+                                    + ledger.departed_count + ledger.completed_count):
+            errors.append('arrived != queued + in flight + departed + completed (counts)')
+        if errors:
+            raise ConservationError('; '.join(errors))
+        return ledger
+
+    def _walk_queues(self, errors: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """Walk every queue from its head: (slots, agents) of the jobs met, in walk order.
+
+        Broken lists (a head or next pointer past the jobs arrived, a cycle, a tail that
+        does not end its list, prev pointers that disagree) are noted in ``errors``.
+        """
         agents = np.flatnonzero(self._head >= 0)
         if np.any((self._head < 0) != (self._tail < 0)):
             errors.append('head and tail disagree on which queues are empty')
         cur = self._head[agents]
-        if np.any(cur >= k):
+        if np.any(cur >= self._size):
             errors.append('a head points past the jobs arrived')
             cur = np.zeros(0, _I64)
             agents = cur
-        back = np.full(cur.size, -1, _I64)
-        walked = 0
-        heads_bad = 0
-        broken = False
-        while cur.size > 4:    # all queues in step; the last few long ones in plain Python
-            if np.any(prv[cur] != back):
-                heads_bad += 1
-            seen_slots.append(cur)
-            seen_agents.append(agents)
-            walked += cur.size
-            if walked > k:
-                errors.append('a queue has a cycle')
-                broken = True
-                break
-            nx = nxt[cur]
-            end = nx < 0
-            if end.any() and np.any(self._tail[agents[end]] != cur[end]):
-                errors.append('a tail does not end its list')
-            live = ~end
-            if np.any(nx[live] >= k):
-                errors.append('a next pointer points past the jobs arrived')
-                broken = True
-                break
-            back = cur[live]
-            cur = nx[live]
-            agents = agents[live]
-        if cur.size and not broken:
-            nl = nxt[:k].tolist()
-            pl = prv[:k].tolist()
-            tails = self._tail.tolist()
-            for ag, c, b in zip(agents.tolist(), cur.tolist(), back.tolist()):
-                out = []
-                while not broken:
-                    if pl[c] != b:
-                        heads_bad += 1
-                    out.append(c)
-                    walked += 1
-                    if walked > k:
-                        errors.append('a queue has a cycle')
-                        broken = True
-                    nx = nl[c]
-                    if nx < 0:
-                        if tails[ag] != c:
-                            errors.append('a tail does not end its list')
-                        break
-                    if nx >= k:
-                        errors.append('a next pointer points past the jobs arrived')
-                        broken = True
-                    b, c = c, nx
-                seen_slots.append(np.asarray(out, _I64))
-                seen_agents.append(np.full(len(out), ag, _I64))
-                if broken:
-                    break
-        if heads_bad:
+        walk = _QueueWalk(self._size, self._next, self._prev, self._tail, errors)
+        cur, agents, back = walk.in_step(cur, agents)
+        if cur.size and not walk.broken:
+            walk.one_by_one(cur, agents, back)
+        if walk.heads_bad:
             errors.append('prev pointers disagree with next pointers')
-        if seen_slots:
-            vs = np.concatenate(seen_slots)
-            va = np.concatenate(seen_agents)
-            visits = np.bincount(vs, minlength=k)
-            q_count = np.bincount(va, minlength=n)
-            q_work = np.bincount(va, weights=rem[vs], minlength=n)
-        done = self._done[:k] >= 0
-        fly = self._fly[:k]
-        gone = self._gone[:k]
+        if not walk.slots:
+            return np.zeros(0, _I64), np.zeros(0, _I64)
+        return np.concatenate(walk.slots), np.concatenate(walk.agents)
+
+    def _check_places(self, visits: np.ndarray, q_count: np.ndarray, done: np.ndarray,
+                      fly: np.ndarray, gone: np.ndarray, errors: list[str]) -> None:
+        """Each job in exactly one place; ids unique; counters and partial service sound."""
+        k = self._size
+        rem, cx = self._rem[:k], self._cx[:k]
         queued = visits > 0
         if np.any(visits > 1):
             errors.append(f'{int((visits > 1).sum())} jobs are queued more than once')
@@ -723,20 +810,25 @@ class JobQueues:
         is_head = np.zeros(k, bool)
         hs = self._head[self._head >= 0]
         is_head[hs[hs < k]] = True
-        full = rem[:k] == cx[:k]
+        full = rem == cx
         if np.any(queued & ~is_head & ~full) or np.any((fly | gone) & ~full):
             errors.append('a job that is not in service has been partly served')
-        if np.any(queued & ~((rem[:k] > 0) & (rem[:k] <= cx[:k]))):
+        if np.any(queued & ~((rem > 0) & (rem <= cx))):
             errors.append('a queued job has remaining work outside (0, complexity]')
-        total = float(cx[:k].sum())
-        tol = rtol * max(total, 1.0)
-        served_true = float(cx[:k][done].sum() + (cx[:k] - rem[:k])[queued].sum())
+
+    def _check_work(self, queued: np.ndarray, q_work: np.ndarray, done: np.ndarray,
+                    fly: np.ndarray, gone: np.ndarray, tol: float, errors: list[str]
+                    ) -> None:
+        """The kept work totals (and per-agent queued work) against the jobs, within tol."""
+        k = self._size
+        rem, cx = self._rem[:k], self._cx[:k]
+        served_true = float(cx[done].sum() + (cx - rem)[queued].sum())
         checks = (
-            ('arrived work', float(self.arrived_work.sum()), total),
-            ('queued work', float(self._work.sum()), float(rem[:k][queued].sum())),
-            ('in-flight work', self._fly_work, float(cx[:k][fly].sum())),
-            ('departed work', self._gone_work, float(cx[:k][gone].sum())),
-            ('completed work', float(self.completed_work.sum()), float(cx[:k][done].sum())),
+            ('arrived work', float(self.arrived_work.sum()), float(cx.sum())),
+            ('queued work', float(self._work.sum()), float(rem[queued].sum())),
+            ('in-flight work', self._fly_work, float(cx[fly].sum())),
+            ('departed work', self._gone_work, float(cx[gone].sum())),
+            ('completed work', float(self.completed_work.sum()), float(cx[done].sum())),
             ('served work', float(self.served_work.sum()), served_true),
         )
         for name, kept, true in checks:
@@ -744,12 +836,3 @@ class JobQueues:
                 errors.append(f'{name}: kept {kept!r}, recomputed {true!r}')
         if np.any(np.abs(q_work - self._work) > tol):
             errors.append('per-agent queued work disagrees with the queues')
-        ledger = self.ledger()
-        if abs(ledger.work_balance) > tol:
-            errors.append(f'work balance off by {ledger.work_balance!r}')
-        if ledger.arrived_count != (ledger.queued_count + ledger.in_flight_count
-                                    + ledger.departed_count + ledger.completed_count):
-            errors.append('arrived != queued + in flight + departed + completed (counts)')
-        if errors:
-            raise ConservationError('; '.join(errors))
-        return ledger
