@@ -207,7 +207,7 @@ def step_sizes(out: Path, quick: bool) -> dict[str, Any]:
     steps = [StepSize('constant', alpha=a) for a in (0.02, 0.05, 0.1, 0.2, 0.3)]
     steps.append(StepSize('decreasing', a=1.0, b=1.0))
     replicas = 10 if quick else 50
-    numbers = {}
+    numbers: dict[str, Any] = {}
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for step in steps:
         scen = base.with_changes(protocol=_replace_step(base, step))

@@ -20,6 +20,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 import sys  # noqa: E402
+from typing import Any, Mapping  # noqa: E402
 
 from lb_consensus.cli.errors import command, Parser  # noqa: E402
 from lb_consensus.core.scenario import MODES, load_scenario  # noqa: E402
@@ -72,7 +73,7 @@ def _parser() -> Parser:
     return p
 
 
-def _text(summary: dict, out: Path) -> str:
+def _text(summary: Mapping[str, Any], out: Path) -> str:
     ms = summary['makespan']
     lines = [
         f"{summary['scenario']}: mode {summary['mode']}, redistribution "

@@ -195,7 +195,7 @@ def _step(cond: Mapping[str, Any], prefix: str) -> str:
             if bound is not None else f'{cond["alpha"]:g} < inf: yes')
 
 
-def _eigen_table(result: Mapping[str, Any], names: list[str]) -> list[str]:
+def _eigen_table(result: Mapping[str, Any], names: Sequence[str]) -> list[str]:
     variants = result['variants']
     dims = {v: variants[v]['dimension'] for v in names}
     shown = min(EIGEN_ROWS, max(dims.values()))
@@ -204,7 +204,7 @@ def _eigen_table(result: Mapping[str, Any], names: list[str]) -> list[str]:
     sizes = ', '.join(f'{v}: {d}' for v, d in dims.items())
     title = (f'eigenvalues of the continuous-time matrix K ({sizes}; first {shown} by '
              'decreasing real part)')
-    cols = (['paper'] if paper else []) + names
+    cols = (['paper'] if paper else []) + list(names)
     lines = [title, '    ' + ''.join(c.ljust(22) for c in cols)]
     for k in range(shown):
         vals = ([_complex(paper[k]) if k < len(paper) else ''] if paper else []) + \

@@ -41,7 +41,8 @@ from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
     run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
-from lb_consensus.core.scenario import load_scenario, parse_scenario, Scenario, ScenarioError
+from lb_consensus.core.scenario import (load_scenario, Mode, MODES, parse_scenario, Scenario,
+                                        ScenarioError)
 from lb_consensus.nodes import topics
 
 __all__ = ['LoadAgent', 'ParameterError', 'main', 'jobs_from_msg', 'jobs_to_msg']
@@ -67,6 +68,16 @@ def initial_records(scenario: Scenario, agent_id: int) -> list[JobRecord]:
 
 LATENCY_SAMPLES = 2000  # newest stamp-to-receipt latencies kept per link
 
+
+
+def _mode(value: str) -> Mode | None:
+    """The mode parameter: '' (None: the scenario's) or one of the modes."""
+    for mode in MODES:
+        if value == mode:
+            return mode
+    if value:
+        raise ParameterError(f"parameter mode: {value!r} is not one of '', paper, jobs")
+    return None
 
 class LoadAgent(Node):
     """One agent: publishes its load, hears its neighbours, runs the core's step per tick."""
@@ -97,14 +108,13 @@ class LoadAgent(Node):
                                      RUN_CONTROL_QOS)
             self._timer = self.create_timer(self._poll_period(), self.on_timer)
 
-    def _read_parameters(self) -> tuple[str, str, int, bool, str]:
+    def _read_parameters(self) -> tuple[str, Mode | None, int, bool, str]:
         """The start-up parameters (each checked once); returns those the core is built from."""
         self.agent_id = self._param('agent_id', 0, 'this agent\'s id', int, minimum=0)
         path = self._param('scenario', '', 'scenario YAML file (empty: the parameters below)',
                            str)
-        mode = self._param('mode', '', "'' (the scenario's), 'paper' or 'jobs'", str)
-        if mode not in ('', 'paper', 'jobs'):
-            raise ParameterError(f"parameter mode: {mode!r} is not one of '', paper, jobs")
+        raw_mode = self._param('mode', '', "'' (the scenario's), 'paper' or 'jobs'", str)
+        mode = _mode(raw_mode)
         self.tick_period = self._param('tick_period', 0.1, 'seconds per tick', float,
                                        positive=True)
         self.max_ticks = self._param('ticks', 0, 'ticks to run, 0 = until stopped', int,
@@ -133,14 +143,15 @@ class LoadAgent(Node):
         self.faults = {'dropped': 0, 'duplicated': 0}
         return path, mode, retry, redistribution, journal_dir
 
-    def _make_core(self, path: str, mode: str, retry: int, redistribution: bool) -> AgentConfig:
+    def _make_core(self, path: str, mode: Mode | None, retry: int,
+                   redistribution: bool) -> AgentConfig:
         """The scenario (a file, or the one-agent parameters) and the AgentCore it gives."""
         try:
             if path:
                 self.scenario = load_scenario(path)
             else:
                 self.scenario = self._scenario_from_parameters()
-            cfg = AgentConfig.from_scenario(self.scenario, self.agent_id, mode=mode or None,
+            cfg = AgentConfig.from_scenario(self.scenario, self.agent_id, mode=mode,
                                             retry_ticks=retry, redistribution=redistribution)
             if not path:  # a one-agent view: the neighbours' productivities are not known
                 cfg = dataclasses.replace(cfg, productivities=())
