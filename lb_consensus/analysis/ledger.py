@@ -8,7 +8,6 @@ from typing import Any
 
 import numpy as np
 
-from lb_consensus.analysis.metrics import _arrived_jobs
 from lb_consensus.analysis.run import _last_rows, Run
 
 __all__ = ['ledger']
@@ -31,7 +30,7 @@ def _work_ledger(run: Run) -> dict[str, Any]:
     done = np.where(ok, run.loads['work_completed'][li, cols], 0.0)
     stamp = np.where(ok, run.stamp_ns[li, cols], 0)
     initial = np.asarray(run.scenario.agents.initial_queue, dtype=float)
-    jobs = _arrived_jobs(run)
+    jobs = run.arrived_jobs
     acks = run.arrival_acks
     arrived = np.zeros(n)
     if len(jobs['id']):
@@ -77,7 +76,7 @@ def _first_accepted_acks(run: Run) -> dict[str, np.ndarray]:
 
 
 def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
-    jobs = _arrived_jobs(run)
+    jobs = run.arrived_jobs
     problems: list[str] = []
     jid = jobs['id']
     # job ids must be unique

@@ -3,13 +3,11 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
-from lb_consensus.core import workload
-from lb_consensus.analysis.run import _last_rows, Run
+from lb_consensus.analysis.run import Run
 
 __all__ = ['metrics']
 
@@ -49,68 +47,8 @@ def metrics(run: Run) -> dict[str, Any]:
     return out
 
 
-def _initial_jobs(run: Run) -> workload.Jobs:
-    return workload.initial_jobs(run.scenario)
-
-
-def _arrived_jobs(run: Run) -> dict[str, np.ndarray]:
-    """Every job that arrived: id, agent, complexity, arrival tick, initial (or a batch)."""
-    init = _initial_jobs(run) if run.mode == 'jobs' else None
-    ids = [np.arange(init.count, dtype=np.int64)] if init is not None else []
-    agent = [init.agents.astype(np.int64)] if init is not None else []
-    comp = [init.complexities] if init is not None else []
-    tick = [np.zeros(init.count, dtype=np.int64)] if init is not None else []
-    # batches applied: those with an ArrivalAck from their target, or (the recorder missed
-    # the ack) one of whose jobs was later sent on or completed: only the target can have
-    # applied it
-    A, acks = run.arrivals, run.arrival_acks
-    applied = np.isin(A['batch_id'], acks['batch_id']) if len(A['batch_id']) else \
-        np.zeros(0, dtype=bool)
-    rows = A['job_batch']
-    inferred = np.zeros(0, dtype=np.int64)
-    if len(rows) and not applied.all():
-        later = np.isin(A['job_id'], np.concatenate([run.transfer_jobs['id'],
-                                                     run.completions['id']]))
-        seen = np.zeros(len(applied), dtype=bool)
-        seen[rows[later]] = True
-        # the rest: an agent's own count of the jobs it took in (jobs_arrived in its last
-        # LoadStamped) beyond what the bag shows is the oldest of its unacknowledged batches
-        size = np.bincount(rows, minlength=len(applied))
-        last = _last_rows(run)
-        for i in range(run.n):
-            if last[i] < 0:
-                continue
-            reported = run.loads['jobs_arrived'][last[i], i]
-            mine = A['target'] == i
-            extra = int(reported) - int(size[mine & (applied | seen)].sum()) \
-                if not math.isnan(reported) else 0
-            todo = np.flatnonzero(mine & ~(applied | seen) & (A['tick'] <= last[i]))
-            todo = todo[np.argsort(A['tick'][todo], kind='stable')]
-            cum = np.cumsum(size[todo])
-            if extra > 0 and extra in cum:
-                seen[todo[:int(np.searchsorted(cum, extra)) + 1]] = True
-        inferred = np.flatnonzero(seen & ~applied)  # rows of A
-        applied = applied | seen
-    if len(rows):
-        use = applied[rows]
-        ids.append(A['job_id'][use])
-        agent.append(A['target'][rows][use])
-        comp.append(A['job_complexity'][use])
-        tick.append(A['job_arrival_tick'][use])
-    def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
-        return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
-
-    initial = np.zeros(sum(len(v) for v in ids), dtype=bool)
-    if init is not None:
-        initial[:init.count] = True
-    return {'id': cat(ids, np.int64), 'agent': cat(agent, np.int64),
-            'complexity': cat(comp, np.float64), 'tick': cat(tick, np.int64),
-            'acks_inferred': inferred,  # rows of run.arrivals applied without an ack
-            'initial': initial}
-
-
 def _sojourn(run: Run) -> dict[str, Any] | None:
-    jobs = _arrived_jobs(run)
+    jobs = run.arrived_jobs
     C = run.completions
     if not len(C['id']) or not len(jobs['id']):
         return {'completed': 0}

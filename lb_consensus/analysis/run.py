@@ -4,17 +4,20 @@
 from __future__ import annotations
 
 from array import array
+import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, NamedTuple, TypedDict
 
 import numpy as np
 import yaml
 
 from lb_consensus import bags
+from lb_consensus.core import workload
 from lb_consensus.core.scenario import parse_scenario, Scenario, ScenarioError
 
-__all__ = ['AnalysisError', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES', 'load_run']
+__all__ = ['AnalysisError', 'ArrivedJobs', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES', 'load_run']
 
 PKG = bags.INTERFACE_PACKAGE + '/msg/'
 
@@ -32,6 +35,18 @@ class AnalysisError(Exception):
 
 
 # -- the run --------------------------------------------------------------------------------
+
+class ArrivedJobs(TypedDict):
+    """Every job that arrived: the initial ones (jobs mode), then those of applied batches."""
+
+    id: np.ndarray             # (J,) int64
+    agent: np.ndarray          # (J,) int64 the agent it arrived at
+    complexity: np.ndarray     # (J,) float64
+    tick: np.ndarray           # (J,) int64 arrival tick
+    acks_inferred: np.ndarray  # rows of Run.arrivals applied without an ArrivalAck in the bag
+    initial: np.ndarray        # (J,) bool: an initial job
+
+
 
 @dataclass
 class Run:
@@ -73,6 +88,11 @@ class Run:
     @property
     def missing_per_agent(self) -> list[int]:
         return [int(v) for v in (~self.present).sum(axis=0)]
+
+    @cached_property
+    def arrived_jobs(self) -> ArrivedJobs:
+        """Every job that arrived (computed once: the metrics and the ledger both use it)."""
+        return _arrived_jobs(self)
 
     def filled(self, name: str) -> np.ndarray:
         """A LoadStamped field with missing ticks filled by the agent's previous value."""
@@ -137,12 +157,42 @@ def _reader_path(path: Path) -> tuple[Path, str, list[str]]:
 
 def load_run(path: str | Path) -> Run:
     """Read a bag into a :class:`Run`; AnalysisError (one line) if it cannot be analysed."""
-    path = Path(path)
-    path, note, warnings = _reader_path(path)
+    path, note, warnings = _reader_path(Path(path))
+    info = _bag_info(path)
+    lb_topics = _lb_topics(path, info)
+    kinds = {t: i.msgtype[len(PKG):] for t, i in lb_topics.items()}
+    dec = _read_messages(path, kinds)
+    scenario = _scenario(path, info, dec.control, warnings)
+    n = scenario.n
+    grid = _load_grid(path, dec.release_loads(), n, warnings)
+    T = grid.ticks
+    topo_present = _topology_ticks(dec.topo_ticks, T, warnings)
+    tick_period, start_ns = _clock(dec.control, grid)
+    _topic_warnings(kinds, scenario.protocol.mode, warnings)
+    topo = _np(dec.topo)
+    return Run(
+        path=path, scenario=scenario, mode=scenario.protocol.mode,
+        tick_period=float(tick_period), start_ns=int(start_ns), ticks=T, n=n,
+        loads=grid.loads, present=grid.present, stamp_ns=grid.stamp_ns, recv_ns=grid.recv_ns,
+        duplicate_loads=grid.duplicates, topo_present=topo_present, topo_tick=topo['tick'],
+        topo_src=topo['src'], topo_dst=topo['dst'],
+        arrivals={**_np(dec.batches), **{f'job_{k}': v for k, v in _np(dec.batch_jobs).items()}},
+        arrival_acks=_np(dec.arrival_acks), transfers=_np(dec.transfers),
+        transfer_jobs=_np(dec.transfer_jobs), acks=_np(dec.acks),
+        completions=_np(dec.completions), delays=_np(dec.delays),
+        control_count=dec.control_count, message_count=dec.count,
+        topics={t: i.count for t, i in lb_topics.items()}, warnings=warnings, reindexed=note)
+
+
+def _bag_info(path: Path) -> bags.BagInfo:
     try:
-        info = bags.bag_info(path)
+        return bags.bag_info(path)
     except bags.BagError as err:
         raise AnalysisError(str(err)) from None
+
+
+def _lb_topics(path: Path, info: bags.BagInfo) -> dict[str, bags.TopicInfo]:
+    """The lb/ topics of lb_consensus_msgs types; AnalysisError without a LoadStamped one."""
     lb_topics = {t: i for t, i in info.topics.items()
                  if t.lstrip('/').startswith('lb/') and i.msgtype.startswith(PKG)}
     if not lb_topics:
@@ -152,129 +202,201 @@ def load_run(path: str | Path) -> Run:
     if not any(i.msgtype == PKG + 'LoadStamped' for i in lb_topics.values()):
         raise AnalysisError(f'{path}: no LoadStamped topic (lb/agent_<i>/load): nothing to '
                             'analyse')
+    return lb_topics
 
-    ls = _arrays({'agent': 'q', 'tick': 'q', 'stamp': 'q', 'recv': 'q',
-                  **{f: 'd' for f in LOAD_FIELDS}})
-    topo = _arrays({'tick': 'q', 'src': 'q', 'dst': 'q'})
-    topo_ticks = array('q')
-    arr_b = _arrays({'batch_id': 'q', 'target': 'q', 'tick': 'q'})
-    arr_j = _arrays({'batch': 'q', 'id': 'q', 'complexity': 'd', 'arrival_tick': 'q'})
-    arr_a = _arrays({'batch_id': 'q', 'agent': 'q', 'tick': 'q', 'stamp_ns': 'q',
-                     'job_count': 'q'})
-    tr = _arrays({'sender': 'q', 'transfer_id': 'q', 'receiver': 'q', 'tick': 'q',
-                  'recv_ns': 'q', 'copies': 'q'})
-    tr_j = _arrays({'transfer': 'q', 'id': 'q', 'complexity': 'd'})
-    ack = _arrays({'sender': 'q', 'transfer_id': 'q', 'receiver': 'q', 'tick': 'q',
-                   'accepted': 'q', 'job_count': 'q', 'work': 'd', 'stamp_ns': 'q'})
-    done = _arrays({'agent': 'q', 'tick': 'q', 'id': 'q', 'stamp_ns': 'q'})
-    dl = _arrays({'agent': 'q', 'tick': 'q', 'neighbor': 'q', 'delay': 'q'})
-    seen_batches: set[int] = set()
-    seen_topo: set[int] = set()  # every host's topology manager draws the same links
-    seen_done: set[tuple[int, int]] = set()  # a restarted agent resends its last completions
-    seen_transfers: dict[tuple[int, int], int] = {}
-    control: Any = None
-    control_count = 0
-    count = 0
-    counts: dict[str, int] = {}
-    kinds = {t: i.msgtype[len(PKG):] for t, i in lb_topics.items()}
-    ls_append = [ls[f].append for f in LOAD_FIELDS]
+
+# -- reading the bag: one decoder per message kind ------------------------------------------
+
+class _Control(NamedTuple):
+    """The first RunControl of the bag."""
+
+    scenario_yaml: str
+    scenario_name: str
+    mode: str
+    tick_period: float
+    ticks: int
+    start_ns: int
+
+
+class _Decoder:
+    """The bag's messages reduced to numbers in ``array.array`` buffers (no message is kept).
+
+    One method per message kind (:data:`_DECODERS`); copies a recorder received twice (the
+    topology every host draws, a restarted agent's last completions, a resent transfer or
+    arrival batch) are kept once.
+    """
+
+    def __init__(self) -> None:
+        self.loads = _arrays({'agent': 'q', 'tick': 'q', 'stamp': 'q', 'recv': 'q',
+                              **{f: 'd' for f in LOAD_FIELDS}})
+        self.topo = _arrays({'tick': 'q', 'src': 'q', 'dst': 'q'})
+        self.topo_ticks = array('q')
+        self.batches = _arrays({'batch_id': 'q', 'target': 'q', 'tick': 'q'})
+        self.batch_jobs = _arrays({'batch': 'q', 'id': 'q', 'complexity': 'd',
+                                   'arrival_tick': 'q'})
+        self.arrival_acks = _arrays({'batch_id': 'q', 'agent': 'q', 'tick': 'q',
+                                     'stamp_ns': 'q', 'job_count': 'q'})
+        self.transfers = _arrays({'sender': 'q', 'transfer_id': 'q', 'receiver': 'q',
+                                  'tick': 'q', 'recv_ns': 'q', 'copies': 'q'})
+        self.transfer_jobs = _arrays({'transfer': 'q', 'id': 'q', 'complexity': 'd'})
+        self.acks = _arrays({'sender': 'q', 'transfer_id': 'q', 'receiver': 'q', 'tick': 'q',
+                             'accepted': 'q', 'job_count': 'q', 'work': 'd', 'stamp_ns': 'q'})
+        self.completions = _arrays({'agent': 'q', 'tick': 'q', 'id': 'q', 'stamp_ns': 'q'})
+        self.delays = _arrays({'agent': 'q', 'tick': 'q', 'neighbor': 'q', 'delay': 'q'})
+        self.control: _Control | None = None
+        self.control_count = 0
+        self.count = 0          # every message read, duplicates included
+        self._load_append = [self.loads[f].append for f in LOAD_FIELDS]
+        self._seen_batches: set[int] = set()
+        self._seen_topo: set[int] = set()  # every host's topology manager draws the same links
+        self._seen_done: set[tuple[int, int]] = set()  # a restarted agent resends completions
+        self._seen_transfers: dict[tuple[int, int], int] = {}
+
+    def read(self, path: Path, kinds: dict[str, str]) -> None:
+        """Every message of the topics ``kinds`` (topic -> message kind) through its decoder."""
+        for item in bags.iter_messages(path, topics=list(kinds)):
+            self.count += 1
+            decode = _DECODERS.get(kinds[item.topic])
+            if decode is not None:
+                decode(self, item.msg, item.timestamp)
+
+    def release_loads(self) -> dict[str, np.ndarray]:
+        """The LoadStamped columns as numpy arrays; the buffers are freed."""
+        out = _np(self.loads)
+        self.loads = {}
+        self._load_append = []
+        return out
+
+    def load_stamped(self, m: Any, timestamp: int) -> None:
+        ls = self.loads
+        ls['agent'].append(m.agent_id)
+        ls['tick'].append(m.tick)
+        ls['stamp'].append(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
+        ls['recv'].append(timestamp)
+        for app, v in zip(self._load_append, (
+                m.queue_length, m.productivity, m.load, m.jobs_queued, m.jobs_arrived,
+                m.jobs_completed, m.jobs_sent, m.jobs_received, m.work_completed,
+                m.work_sent, m.work_received, m.transfers_pending, m.work_pending,
+                m.step_size, m.control)):
+            app(v)
+
+    def link_delay(self, m: Any, timestamp: int) -> None:
+        dl = self.delays
+        k = len(m.neighbors)
+        dl['agent'].extend([m.agent_id] * k)
+        dl['tick'].extend([m.tick] * k)
+        dl['neighbor'].extend(np.asarray(m.neighbors, dtype=np.int64).tolist())
+        dl['delay'].extend(np.asarray(m.delay_ticks, dtype=np.int64).tolist())
+
+    def topology_update(self, m: Any, timestamp: int) -> None:
+        if m.tick in self._seen_topo:
+            return
+        self._seen_topo.add(int(m.tick))
+        topo = self.topo
+        k = len(m.source_agents)
+        self.topo_ticks.append(m.tick)
+        topo['tick'].extend([m.tick] * k)
+        topo['src'].extend(np.asarray(m.source_agents, dtype=np.int64).tolist())
+        topo['dst'].extend(np.asarray(m.target_agents, dtype=np.int64).tolist())
+
+    def jobs_completed(self, m: Any, timestamp: int) -> None:
+        if (m.agent_id, m.tick) in self._seen_done:
+            return
+        self._seen_done.add((int(m.agent_id), int(m.tick)))
+        done = self.completions
+        ids = np.asarray(m.job_ids, dtype=np.int64).tolist()
+        k = len(ids)
+        done['agent'].extend([m.agent_id] * k)
+        done['tick'].extend([m.tick] * k)
+        done['id'].extend(ids)
+        done['stamp_ns'].extend([_stamp(m.header)] * k)
+
+    def job_transfer(self, m: Any, timestamp: int) -> None:
+        tr, tr_j = self.transfers, self.transfer_jobs
+        key = (int(m.sender), int(m.transfer_id))
+        row = self._seen_transfers.get(key)
+        if row is not None:
+            tr['copies'][row] += 1
+            return
+        row = self._seen_transfers[key] = len(tr['sender'])
+        tr['sender'].append(m.sender)
+        tr['transfer_id'].append(m.transfer_id)
+        tr['receiver'].append(m.receiver)
+        tr['tick'].append(m.tick)
+        tr['recv_ns'].append(timestamp)
+        tr['copies'].append(1)
+        for j in m.jobs:
+            tr_j['transfer'].append(row)
+            tr_j['id'].append(j.id)
+            tr_j['complexity'].append(j.complexity)
+
+    def transfer_ack(self, m: Any, timestamp: int) -> None:
+        for name, v in (('sender', m.sender), ('transfer_id', m.transfer_id),
+                        ('receiver', m.receiver), ('tick', m.tick),
+                        ('accepted', int(bool(m.accepted))), ('job_count', m.job_count),
+                        ('work', m.work), ('stamp_ns', _stamp(m.header))):
+            self.acks[name].append(v)
+
+    def job_arrivals(self, m: Any, timestamp: int) -> None:
+        if m.batch_id in self._seen_batches:
+            return
+        self._seen_batches.add(int(m.batch_id))
+        arr_b, arr_j = self.batches, self.batch_jobs
+        row = len(arr_b['batch_id'])
+        arr_b['batch_id'].append(m.batch_id)
+        arr_b['target'].append(m.target_agent)
+        arr_b['tick'].append(m.tick)
+        for j in m.jobs:
+            arr_j['batch'].append(row)
+            arr_j['id'].append(j.id)
+            arr_j['complexity'].append(j.complexity)
+            arr_j['arrival_tick'].append(j.arrival_tick)
+
+    def arrival_ack(self, m: Any, timestamp: int) -> None:
+        for name, v in (('batch_id', m.batch_id), ('agent', m.agent_id),
+                        ('tick', m.tick), ('stamp_ns', _stamp(m.header)),
+                        ('job_count', m.job_count)):
+            self.arrival_acks[name].append(v)
+
+    def run_control(self, m: Any, timestamp: int) -> None:
+        self.control_count += 1
+        if self.control is None:
+            start = int(m.start_time.sec) * 1_000_000_000 + int(m.start_time.nanosec)
+            self.control = _Control(str(m.scenario_yaml), str(m.scenario_name), str(m.mode),
+                                    float(m.tick_period), int(m.ticks), start)
+
+
+# message kind (the type name in lb_consensus_msgs) -> its decoder; other kinds are counted
+_DECODERS: dict[str, Callable[[_Decoder, Any, int], None]] = {
+    'LoadStamped': _Decoder.load_stamped,
+    'LinkDelay': _Decoder.link_delay,
+    'TopologyUpdate': _Decoder.topology_update,
+    'JobsCompleted': _Decoder.jobs_completed,
+    'JobTransfer': _Decoder.job_transfer,
+    'TransferAck': _Decoder.transfer_ack,
+    'JobArrivals': _Decoder.job_arrivals,
+    'ArrivalAck': _Decoder.arrival_ack,
+    'RunControl': _Decoder.run_control,
+}
+
+
+def _read_messages(path: Path, kinds: dict[str, str]) -> _Decoder:
+    """The bag read once; a bag or value fault is an AnalysisError."""
+    dec = _Decoder()
     try:
-        for item in bags.iter_messages(path, topics=list(lb_topics)):
-            count += 1
-            kind = kinds[item.topic]
-            m = item.msg
-            if kind == 'LoadStamped':
-                ls['agent'].append(m.agent_id)
-                ls['tick'].append(m.tick)
-                ls['stamp'].append(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
-                ls['recv'].append(item.timestamp)
-                for app, v in zip(ls_append, (
-                        m.queue_length, m.productivity, m.load, m.jobs_queued, m.jobs_arrived,
-                        m.jobs_completed, m.jobs_sent, m.jobs_received, m.work_completed,
-                        m.work_sent, m.work_received, m.transfers_pending, m.work_pending,
-                        m.step_size, m.control)):
-                    app(v)
-            elif kind == 'LinkDelay':
-                k = len(m.neighbors)
-                dl['agent'].extend([m.agent_id] * k)
-                dl['tick'].extend([m.tick] * k)
-                dl['neighbor'].extend(np.asarray(m.neighbors, dtype=np.int64).tolist())
-                dl['delay'].extend(np.asarray(m.delay_ticks, dtype=np.int64).tolist())
-            elif kind == 'TopologyUpdate':
-                if m.tick in seen_topo:
-                    continue
-                seen_topo.add(int(m.tick))
-                k = len(m.source_agents)
-                topo_ticks.append(m.tick)
-                topo['tick'].extend([m.tick] * k)
-                topo['src'].extend(np.asarray(m.source_agents, dtype=np.int64).tolist())
-                topo['dst'].extend(np.asarray(m.target_agents, dtype=np.int64).tolist())
-            elif kind == 'JobsCompleted':
-                if (m.agent_id, m.tick) in seen_done:
-                    continue
-                seen_done.add((int(m.agent_id), int(m.tick)))
-                ids = np.asarray(m.job_ids, dtype=np.int64).tolist()
-                k = len(ids)
-                done['agent'].extend([m.agent_id] * k)
-                done['tick'].extend([m.tick] * k)
-                done['id'].extend(ids)
-                done['stamp_ns'].extend([_stamp(m.header)] * k)
-            elif kind == 'JobTransfer':
-                key = (int(m.sender), int(m.transfer_id))
-                row = seen_transfers.get(key)
-                if row is not None:
-                    tr['copies'][row] += 1
-                    continue
-                row = seen_transfers[key] = len(tr['sender'])
-                tr['sender'].append(m.sender)
-                tr['transfer_id'].append(m.transfer_id)
-                tr['receiver'].append(m.receiver)
-                tr['tick'].append(m.tick)
-                tr['recv_ns'].append(item.timestamp)
-                tr['copies'].append(1)
-                for j in m.jobs:
-                    tr_j['transfer'].append(row)
-                    tr_j['id'].append(j.id)
-                    tr_j['complexity'].append(j.complexity)
-            elif kind == 'TransferAck':
-                for key, v in (('sender', m.sender), ('transfer_id', m.transfer_id),
-                               ('receiver', m.receiver), ('tick', m.tick),
-                               ('accepted', int(bool(m.accepted))), ('job_count', m.job_count),
-                               ('work', m.work), ('stamp_ns', _stamp(m.header))):
-                    ack[key].append(v)
-            elif kind == 'JobArrivals':
-                if m.batch_id in seen_batches:
-                    continue
-                seen_batches.add(int(m.batch_id))
-                row = len(arr_b['batch_id'])
-                arr_b['batch_id'].append(m.batch_id)
-                arr_b['target'].append(m.target_agent)
-                arr_b['tick'].append(m.tick)
-                for j in m.jobs:
-                    arr_j['batch'].append(row)
-                    arr_j['id'].append(j.id)
-                    arr_j['complexity'].append(j.complexity)
-                    arr_j['arrival_tick'].append(j.arrival_tick)
-            elif kind == 'ArrivalAck':
-                for key, v in (('batch_id', m.batch_id), ('agent', m.agent_id),
-                               ('tick', m.tick), ('stamp_ns', _stamp(m.header)),
-                               ('job_count', m.job_count)):
-                    arr_a[key].append(v)
-            elif kind == 'RunControl':
-                control_count += 1
-                if control is None:
-                    start = int(m.start_time.sec) * 1_000_000_000 + int(m.start_time.nanosec)
-                    control = (str(m.scenario_yaml), str(m.scenario_name), str(m.mode),
-                               float(m.tick_period), int(m.ticks), start)
-            counts[kind] = counts.get(kind, 0) + 1
+        dec.read(path, kinds)
     except bags.BagError as err:
         raise AnalysisError(str(err)) from None
     except (OverflowError, ValueError, TypeError) as err:
         raise AnalysisError(f'{path}: a message has a value out of range: {err}') from None
+    return dec
 
-    # -- the scenario -----------------------------------------------------------------------
+
+def _scenario(path: Path, info: bags.BagInfo, control: _Control | None,
+              warnings: list[str]) -> Scenario:
+    """The run's scenario (RunControl, else metadata.yaml) with protocol.mode the run's mode."""
     custom = info.custom_data or {}
-    text = control[0] if control else custom.get(bags.SCENARIO_KEYS['yaml'], '')
+    text = control.scenario_yaml if control else custom.get(bags.SCENARIO_KEYS['yaml'], '')
     if not text:
         raise AnalysisError(f'{path}: no scenario in the bag (no RunControl on /lb/control '
                             f'and no {bags.SCENARIO_KEYS["yaml"]} in metadata.yaml)')
@@ -286,27 +408,47 @@ def load_run(path: str | Path) -> Run:
     except (ScenarioError, yaml.YAMLError) as err:
         raise AnalysisError(f'{path}: the scenario in the bag is not valid: '
                             f'{str(err).splitlines()[0]}') from None
-    mode = (control[2] if control else '') or custom.get(bags.SCENARIO_KEYS['mode'], '') \
+    mode = (control.mode if control else '') or custom.get(bags.SCENARIO_KEYS['mode'], '') \
         or scenario.protocol.mode
     if mode not in ('paper', 'jobs'):
         warnings.append(f'mode {mode!r} in the bag is not paper or jobs: the scenario\'s '
                         f'{scenario.protocol.mode!r} is used')
         mode = scenario.protocol.mode
-    scenario = replace(scenario, protocol=replace(scenario.protocol, mode=mode))
-    n = scenario.n
+    return replace(scenario, protocol=replace(scenario.protocol, mode=mode))
 
-    # -- the loads as (T, n) arrays ---------------------------------------------------------
-    L = _np(ls)
-    agents, ticks = L['agent'], L['tick']
+
+@dataclass
+class _LoadGrid:
+    """The LoadStamped as (T, n) arrays, the first of duplicates kept."""
+
+    ticks: int                     # T
+    loads: dict[str, np.ndarray]   # LOAD_FIELDS -> (T, n) float64, NaN where missing
+    present: np.ndarray            # (T, n) bool
+    stamp_ns: np.ndarray           # (T, n) int64, 0 where missing
+    recv_ns: np.ndarray            # (T, n) int64, 0 where missing
+    duplicates: int
+
+
+def _load_rows(path: Path, L: dict[str, np.ndarray], n: int,
+               warnings: list[str]) -> dict[str, np.ndarray]:
+    """The LoadStamped of agents 0..n-1 (the others dropped with a warning)."""
+    agents = L['agent']
     bad = (agents < 0) | (agents >= n)
     if bad.any():
         warnings.append(f'{int(bad.sum())} LoadStamped of agents outside 0..{n - 1} '
                         f'(e.g. agent {int(agents[bad][0])}) ignored')
         keep = ~bad
         L = {k: v[keep] for k, v in L.items()}
-        agents, ticks = L['agent'], L['tick']
-    if not len(ticks):
+    if not len(L['tick']):
         raise AnalysisError(f'{path}: no LoadStamped of the scenario\'s agents 0..{n - 1}')
+    return L
+
+
+def _load_grid(path: Path, L: dict[str, np.ndarray], n: int,
+               warnings: list[str]) -> _LoadGrid:
+    """The LoadStamped rows (LOAD_FIELDS, agent, tick, stamp, recv) on the (T, n) grid."""
+    L = _load_rows(path, L, n, warnings)
+    agents, ticks = L['agent'], L['tick']
     T = int(ticks.max()) + 1
     if T > 50_000_000 // max(n, 1) + 1:
         raise AnalysisError(f'{path}: LoadStamped tick {T - 1} is implausibly large for '
@@ -329,15 +471,19 @@ def load_run(path: str | Path) -> Run:
     stamp[uniq] = L['stamp'][sel]
     recv = np.zeros(T * n, dtype=np.int64)
     recv[uniq] = L['recv'][sel]
-    present = present.reshape(T, n)
-    missing = int((~present).sum())
+    grid = _LoadGrid(T, loads, present.reshape(T, n), stamp.reshape(T, n),
+                     recv.reshape(T, n), dup)
+    missing = int((~grid.present).sum())
     if missing:
-        per = (~present).sum(axis=0)
+        per = (~grid.present).sum(axis=0)
         worst = int(per.argmax())
         warnings.append(f'{missing} of {T * n} agent-ticks have no LoadStamped in the bag '
                         f'(agent {worst}: {int(per[worst])}); metrics carry the last value')
-    del L, ls
+    return grid
 
+
+def _topology_ticks(topo_ticks: array, T: int, warnings: list[str]) -> np.ndarray:
+    """(T,) bool: the ticks with a TopologyUpdate in the bag."""
     tk = np.frombuffer(topo_ticks, dtype=np.int64) if len(topo_ticks) else \
         np.zeros(0, dtype=np.int64)
     topo_present = np.zeros(T, dtype=bool)
@@ -346,33 +492,27 @@ def load_run(path: str | Path) -> Run:
         warnings.append('no TopologyUpdate in the bag: link frequencies are not estimated')
     elif not topo_present.all():
         warnings.append(f'{int((~topo_present).sum())} of {T} ticks have no TopologyUpdate')
-    Tp = _np(topo)
+    return topo_present
 
+
+def _clock(control: _Control | None, grid: _LoadGrid) -> tuple[float, int]:
+    """Tick period (s) and start time (ns): RunControl's, else guessed from agent 0's stamps."""
     if control:
-        tick_period, start_ns = control[3], control[5]
-    else:
-        ok = present[:, 0]
-        st = stamp[:, 0] if T > 1 else np.zeros(1)
-        tick_period = float(np.median(np.diff(st[ok.nonzero()[0]]))) / 1e9 if ok.sum() > 1 \
-            else 0.1
-        start_ns = int(st[ok][0]) if ok.any() else 0
-    if not any(k == 'LinkDelay' for k in kinds.values()):
-        warnings.append('no LinkDelay topic: delays and the noise level are not estimated')
-    if mode == 'jobs' and not counts.get('JobsCompleted') and not any(
-            k == 'JobsCompleted' for k in kinds.values()):
-        warnings.append('no JobsCompleted topic: the job ledger cannot be checked')
+        return control.tick_period, control.start_ns
+    ok = grid.present[:, 0]
+    st = grid.stamp_ns[:, 0]
+    tick_period = float(np.median(np.diff(st[ok.nonzero()[0]]))) / 1e9 if ok.sum() > 1 \
+        else 0.1
+    start_ns = int(st[ok][0]) if ok.any() else 0
+    return tick_period, start_ns
 
-    return Run(
-        path=path, scenario=scenario, mode=mode, tick_period=float(tick_period),
-        start_ns=int(start_ns), ticks=T, n=n, loads=loads, present=present,
-        stamp_ns=stamp.reshape(T, n), recv_ns=recv.reshape(T, n), duplicate_loads=dup,
-        topo_present=topo_present, topo_tick=Tp['tick'], topo_src=Tp['src'],
-        topo_dst=Tp['dst'], arrivals={**_np(arr_b), **{f'job_{k}': v for k, v in
-                                                       _np(arr_j).items()}},
-        arrival_acks=_np(arr_a), transfers=_np(tr), transfer_jobs=_np(tr_j), acks=_np(ack),
-        completions=_np(done), delays=_np(dl), control_count=control_count,
-        message_count=count, topics={t: i.count for t, i in lb_topics.items()},
-        warnings=warnings, reindexed=note)
+
+def _topic_warnings(kinds: dict[str, str], mode: str, warnings: list[str]) -> None:
+    """What the analysis cannot estimate for lack of a topic."""
+    if 'LinkDelay' not in kinds.values():
+        warnings.append('no LinkDelay topic: delays and the noise level are not estimated')
+    if mode == 'jobs' and 'JobsCompleted' not in kinds.values():
+        warnings.append('no JobsCompleted topic: the job ledger cannot be checked')
 
 
 def _last_rows(run: Run) -> np.ndarray:
@@ -380,3 +520,65 @@ def _last_rows(run: Run) -> np.ndarray:
     T = run.ticks
     last = np.where(run.present.any(axis=0), T - 1 - np.argmax(run.present[::-1], axis=0), -1)
     return last
+
+
+def _arrived_jobs(run: Run) -> ArrivedJobs:
+    """Every job that arrived: id, agent, complexity, arrival tick, initial (or a batch)."""
+    init = workload.initial_jobs(run.scenario) if run.mode == 'jobs' else None
+    ids = [np.arange(init.count, dtype=np.int64)] if init is not None else []
+    agent = [init.agents.astype(np.int64)] if init is not None else []
+    comp = [init.complexities] if init is not None else []
+    tick = [np.zeros(init.count, dtype=np.int64)] if init is not None else []
+    # batches applied: those with an ArrivalAck from their target, or (the recorder missed
+    # the ack) one of whose jobs was later sent on or completed: only the target can have
+    # applied it
+    A, acks = run.arrivals, run.arrival_acks
+    applied = np.isin(A['batch_id'], acks['batch_id']) if len(A['batch_id']) else \
+        np.zeros(0, dtype=bool)
+    rows = A['job_batch']
+    inferred = np.zeros(0, dtype=np.int64)
+    if len(rows) and not applied.all():
+        later = np.isin(A['job_id'], np.concatenate([run.transfer_jobs['id'],
+                                                     run.completions['id']]))
+        seen = np.zeros(len(applied), dtype=bool)
+        seen[rows[later]] = True
+        # the rest: an agent's own count of the jobs it took in (jobs_arrived in its last
+        # LoadStamped) beyond what the bag shows is the oldest of its unacknowledged batches
+        size = np.bincount(rows, minlength=len(applied))
+        last = _last_rows(run)
+        for i in range(run.n):
+            if last[i] < 0:
+                continue
+            reported = run.loads['jobs_arrived'][last[i], i]
+            mine = A['target'] == i
+            extra = int(reported) - int(size[mine & (applied | seen)].sum()) \
+                if not math.isnan(reported) else 0
+            todo = np.flatnonzero(mine & ~(applied | seen) & (A['tick'] <= last[i]))
+            todo = todo[np.argsort(A['tick'][todo], kind='stable')]
+            cum = np.cumsum(size[todo])
+            if extra > 0 and extra in cum:
+                seen[todo[:int(np.searchsorted(cum, extra)) + 1]] = True
+        inferred = np.flatnonzero(seen & ~applied)  # rows of A
+        applied = applied | seen
+    if len(rows):
+        use = applied[rows]
+        ids.append(A['job_id'][use])
+        agent.append(A['target'][rows][use])
+        comp.append(A['job_complexity'][use])
+        tick.append(A['job_arrival_tick'][use])
+
+    def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
+        return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
+
+    initial = np.zeros(sum(len(v) for v in ids), dtype=bool)
+    if init is not None:
+        initial[:init.count] = True
+    return {'id': _frozen(cat(ids, np.int64)), 'agent': _frozen(cat(agent, np.int64)),
+            'complexity': _frozen(cat(comp, np.float64)), 'tick': _frozen(cat(tick, np.int64)),
+            'acks_inferred': _frozen(inferred), 'initial': _frozen(initial)}
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """``a`` made read only (Run.arrived_jobs is shared by the metrics and the ledger)."""
+    a.flags.writeable = False
+    return a
