@@ -4,23 +4,152 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Literal, TypedDict
 
 import numpy as np
 
-from lb_consensus.analysis.run import _last_rows, Run
+from lb_consensus.analysis.run import _last_rows, ArrivedJobs, Run
 
-__all__ = ['ledger']
+__all__ = ['AgentCheck', 'BatchCounts', 'Finding', 'FindingCounts', 'FindingLists', 'HeldAtEnd',
+           'JobLedger', 'Ledger', 'LedgerStatus', 'MissingMessages', 'TransferCounts',
+           'WorkLedger', 'ledger']
+
+
+# -- the results ----------------------------------------------------------------------------
+
+class WorkLedger(TypedDict):
+    """Paper (fluid) mode: where the work went (the fluid protocol creates and destroys it)."""
+
+    kind: Literal['work']
+    mode: Literal['paper']
+    note: str
+    initial_work: float
+    arrived_work: float
+    completed_work: float
+    queued_work: float
+    created_work: float       # queued + completed - initial - arrived
+    sum_of_controls: float
+    clipped_work: float       # created - sum of controls: the clipping at 0
+    per_agent_created: list[float]
+    balanced: bool            # always True: work is not conserved by design
+    problems: list[str]       # always empty
+
+
+# what the job-by-job replay can find wrong with a job
+Finding = Literal['double_completion', 'wrong_agent', 'lost', 'from_nowhere',
+                  'moved_by_non_holder']
+
+
+class FindingCounts(TypedDict):
+    """Per kind of finding, how many."""
+
+    double_completion: int
+    wrong_agent: int
+    lost: int
+    from_nowhere: int
+    moved_by_non_holder: int
+
+
+class FindingLists(TypedDict):
+    """Per kind of finding, the first ``max_listed`` of them (one line each, by job id)."""
+
+    double_completion: list[str]
+    wrong_agent: list[str]
+    lost: list[str]
+    from_nowhere: list[str]
+    moved_by_non_holder: list[str]
+
+
+class LedgerStatus(TypedDict):
+    """Where the jobs are at the end of the bag."""
+
+    arrived: int
+    initial: int
+    new: int
+    completed: int
+    in_flight: int
+    queued: int
+    accounted: int            # completed + in flight + queued + lost
+
+
+class HeldAtEnd(TypedDict):
+    """One agent at the end of the bag: jobs it holds queued, and in its pending transfers."""
+
+    agent: int
+    queued: int
+    in_flight_from: int
+
+
+class AgentCheck(TypedDict):
+    """One agent's last LoadStamped against the queue and pending count the bag gives it."""
+
+    agent: int
+    tick: int | None                 # of its last LoadStamped (None: it published none)
+    reported_queued: int | None
+    reconstructed_queued: int
+    reported_pending: int | None
+    pending_low: int
+    pending_high: int
+    pending_ok: bool
+    ok: bool
+
+
+class MissingMessages(TypedDict):
+    """JobTransfer and JobArrivals the bag misses (ids are 0, 1, .. per sender / run)."""
+
+    missing_transfers: int
+    missing_batches: int
+    transfers_by_sender: list[str]
+    batch_ids: list[int]             # the first 1000
+    text: str                        # '' when nothing is missing
+
+
+class TransferCounts(TypedDict):
+    sent: int                        # distinct (sender, transfer_id)
+    copies: int                      # JobTransfer messages, copies included
+    accepted: int
+    refused: int
+    acks_total: int
+    jobs_moved: int
+
+
+class BatchCounts(TypedDict):
+    sent: int
+    acked: int
+    unacked: int
+
+
+class JobLedger(TypedDict):
+    """Jobs mode: every job completed once, queued or in flight (``balanced`` says all)."""
+
+    kind: Literal['jobs']
+    mode: Literal['jobs']
+    balanced: bool
+    status: LedgerStatus
+    bag_complete: bool
+    arrival_acks_inferred: int
+    unverified: list[str]
+    held_at_end: list[HeldAtEnd]
+    missing: MissingMessages
+    counts: FindingCounts
+    listed: FindingLists
+    problems: list[str]
+    per_agent: list[AgentCheck]
+    transfers: TransferCounts
+    arrival_batches: BatchCounts
+
+
+Ledger = WorkLedger | JobLedger
 
 
 # -- the ledger -----------------------------------------------------------------------------
 
-def ledger(run: Run, *, max_listed: int = 50) -> dict[str, Any]:
+def ledger(run: Run, *, max_listed: int = 50) -> Ledger:
     """The job ledger (jobs mode) or the work ledger (paper mode); ``balanced`` says all."""
     return _job_ledger(run, max_listed) if run.mode == 'jobs' else _work_ledger(run)
 
 
-def _work_ledger(run: Run) -> dict[str, Any]:
+def _work_ledger(run: Run) -> WorkLedger:
     n = run.n
     last = _last_rows(run)
     ok = last >= 0
@@ -75,172 +204,307 @@ def _first_accepted_acks(run: Run) -> dict[str, np.ndarray]:
     return {k: v[sel] for k, v in A.items()}
 
 
-def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
-    jobs = run.arrived_jobs
-    problems: list[str] = []
-    jid = jobs['id']
-    # job ids must be unique
-    uid, cnt = np.unique(jid, return_counts=True)
-    for j in uid[cnt > 1][:max_listed]:
-        problems.append(f'job {int(j)}: arrived {int(cnt[uid == j][0])} times')
-    index = {int(j): k for k, j in enumerate(jid.tolist())}
-    J = len(jid)
-    holder = jobs['agent'].copy()
-    in_flight = np.full(J, -1, dtype=np.int64)   # transfer row while in flight
-    completed = np.zeros(J, dtype=np.int64)
-    completed_by = np.full(J, -1, dtype=np.int64)
-    completed_tick = np.full(J, -1, dtype=np.int64)
+# -- the job ledger: the bag's events replayed job by job -----------------------------------
 
-    TR, TJ = run.transfers, run.transfer_jobs
-    first = _first_accepted_acks(run)
-    tkey = TR['sender'] * (1 << 40) + TR['transfer_id']
-    akey = first['sender'] * (1 << 40) + first['transfer_id']
-    ack_pos = {int(k): r for r, k in enumerate(akey.tolist())}
-    tr_pos = {int(k): r for r, k in enumerate(tkey.tolist())}
-    jobs_of: dict[int, list[int]] = {}
-    for r, j in zip(TJ['transfer'].tolist(), TJ['id'].tolist()):
-        jobs_of.setdefault(r, []).append(j)
-    unknown_acks = [k for k in ack_pos if k not in tr_pos]
-    for k in unknown_acks[:max_listed]:
-        r = ack_pos[k]
-        problems.append(f'transfer {int(first["transfer_id"][r])} of agent '
-                        f'{int(first["sender"][r])}: acknowledged but not in the bag '
-                        f'({int(first["job_count"][r])} jobs unknown)')
+def _key(sender: np.ndarray, transfer_id: np.ndarray) -> np.ndarray:
+    """The key of a transfer: (sender, transfer_id) as one int64."""
+    return sender * (1 << 40) + transfer_id
 
-    # events: (tick, order, stamp, kind, row); order: send 0, accept 1, complete 2
-    ev_tick, ev_ord, ev_stamp, ev_kind, ev_row = [], [], [], [], []
-    if len(TR['sender']):
-        ev_tick.append(TR['tick'])
-        ev_ord.append(np.zeros(len(TR['sender']), dtype=np.int64))
-        ev_stamp.append(TR['recv_ns'])
-        ev_kind.append(np.zeros(len(TR['sender']), dtype=np.int64))
-        ev_row.append(np.arange(len(TR['sender'])))
-    # an acceptance happens after its transfer was sent, whatever the receiver's tick says
-    # (a late receiver's tick lags the sender's)
-    sent_tick = np.array([TR['tick'][tr_pos[k]] if k in tr_pos else -1
-                          for k in akey.tolist()], dtype=np.int64)
-    acc_tick = np.maximum(first['tick'], sent_tick) if len(first['sender']) else first['tick']
-    if len(first['sender']):
-        m = len(first['sender'])
-        ev_tick.append(acc_tick)
-        ev_ord.append(np.ones(m, dtype=np.int64))
-        ev_stamp.append(first['stamp_ns'])
-        ev_kind.append(np.ones(m, dtype=np.int64))
-        ev_row.append(np.arange(m))
-    C = run.completions
+
+class _Transfers:
+    """The run's transfers, each with its first accepted ack (else its first refusal).
+
+    ``sent`` is ``Run.transfers`` (a row per transfer), ``acks`` the rows of
+    :func:`_first_accepted_acks`; ``jobs_of`` maps a row of ``sent`` to its job ids.
+    """
+
+    def __init__(self, run: Run) -> None:
+        self.sent = run.transfers
+        self.acks = _first_accepted_acks(run)
+        self.ack_key = _key(self.acks['sender'], self.acks['transfer_id'])
+        self.ack_of = {int(k): r for r, k in enumerate(self.ack_key.tolist())}
+        self.row_of = {int(k): r for r, k in enumerate(
+            _key(self.sent['sender'], self.sent['transfer_id']).tolist())}
+        self.jobs_of: dict[int, list[int]] = {}
+        TJ = run.transfer_jobs
+        for r, j in zip(TJ['transfer'].tolist(), TJ['id'].tolist()):
+            self.jobs_of.setdefault(r, []).append(j)
+
+    def row_of_ack(self, ack: int) -> int | None:
+        """The transfer (row of ``sent``) an ack answers; None: the bag misses it."""
+        return self.row_of.get(int(self.ack_key[ack]))
+
+    def jobs_of_ack(self, ack: int) -> list[int]:
+        """The job ids of the transfer an ack answers (none when the bag misses it)."""
+        r = self.row_of_ack(ack)
+        return self.jobs_of.get(r, []) if r is not None else []
+
+    def accept_ticks(self) -> np.ndarray:
+        """Per ack its tick, but not before its transfer was sent (a late receiver's tick lags
+        the sender's)."""
+        sent_tick = np.array([self.sent['tick'][self.row_of[k]] if k in self.row_of else -1
+                              for k in self.ack_key.tolist()], dtype=np.int64)
+        return np.maximum(self.acks['tick'], sent_tick)
+
+    def unknown_acks(self, max_listed: int) -> list[str]:
+        """Problems: acks of transfers the bag misses."""
+        A = self.acks
+        unknown = [k for k in self.ack_of if k not in self.row_of]
+        out = []
+        for k in unknown[:max_listed]:
+            r = self.ack_of[k]
+            out.append(f'transfer {int(A["transfer_id"][r])} of agent {int(A["sender"][r])}: '
+                       f'acknowledged but not in the bag ({int(A["job_count"][r])} jobs unknown)')
+        return out
+
+    def counts(self, run: Run, refused: np.ndarray) -> TransferCounts:
+        TR, A = self.sent, self.acks
+        accepted = A['accepted'] == 1
+        return {'sent': int(len(TR['sender'])),
+                'copies': int(TR['copies'].sum()) if len(TR['copies']) else 0,
+                'accepted': int(accepted.sum()),
+                'refused': int(len(refused)),
+                'acks_total': int(len(run.acks['sender'])),
+                'jobs_moved': int(sum(len(self.jobs_of.get(self.row_of.get(int(k), -1), ()))
+                                      for k in self.ack_key[accepted].tolist()))}
+
+
+class _Findings:
+    """Per kind of finding how many, and the first ``max_listed`` texts."""
+
+    def __init__(self, max_listed: int) -> None:
+        self.max_listed = max_listed
+        self.listed: FindingLists = {'double_completion': [], 'wrong_agent': [], 'lost': [],
+                                     'from_nowhere': [], 'moved_by_non_holder': []}
+        self.counts: FindingCounts = {'double_completion': 0, 'wrong_agent': 0, 'lost': 0,
+                                      'from_nowhere': 0, 'moved_by_non_holder': 0}
+
+    def note(self, kind: Finding, text: str) -> None:
+        self.counts[kind] += 1
+        if len(self.listed[kind]) < self.max_listed:
+            self.listed[kind].append(text)
+
+    def any(self) -> bool:
+        return any(self.counts.values())
+
+
+# the replay's events, in this order within a tick (then by stamp)
+SEND, ACCEPT, COMPLETE = 0, 1, 2
+
+
+def _events(tr: _Transfers, C: dict[str, np.ndarray]) -> list[tuple[int, int, int]]:
+    """(kind, row, tick) of every event in replay order (tick, kind, stamp); the row is one of
+    ``tr.sent`` (SEND), of ``tr.acks`` (ACCEPT: the first accepted ack) or of ``C``
+    (COMPLETE: a completion)."""
+    parts: list[tuple[int, np.ndarray, np.ndarray]] = []   # (kind, ticks, stamps)
+    if len(tr.sent['sender']):
+        parts.append((SEND, tr.sent['tick'], tr.sent['recv_ns']))
+    if len(tr.acks['sender']):
+        parts.append((ACCEPT, tr.accept_ticks(), tr.acks['stamp_ns']))
     if len(C['id']):
-        m = len(C['id'])
-        ev_tick.append(C['tick'])
-        ev_ord.append(np.full(m, 2, dtype=np.int64))
-        ev_stamp.append(C['stamp_ns'])
-        ev_kind.append(np.full(m, 2, dtype=np.int64))
-        ev_row.append(np.arange(m))
-    listed = {'double_completion': [], 'wrong_agent': [], 'lost': [], 'from_nowhere': [],
-              'moved_by_non_holder': []}
-    counts = dict.fromkeys(listed, 0)
+        parts.append((COMPLETE, C['tick'], C['stamp_ns']))
+    if not parts:
+        return []
+    tick = np.concatenate([t for _, t, _ in parts])
+    kind = np.concatenate([np.full(len(t), k, dtype=np.int64) for k, t, _ in parts])
+    row = np.concatenate([np.arange(len(t)) for _, t, _ in parts])
+    order = np.lexsort((np.concatenate([s for _, _, s in parts]), kind, tick))
+    return list(zip(kind[order].tolist(), row[order].tolist(), tick[order].tolist()))
 
-    def note(kind: str, text: str) -> None:
-        counts[kind] += 1
-        if len(listed[kind]) < max_listed:
-            listed[kind].append(text)
 
-    if ev_tick:
-        tick_a = np.concatenate(ev_tick)
-        ord_a = np.concatenate(ev_ord)
-        order = np.lexsort((np.concatenate(ev_stamp), ord_a, tick_a))
-        kind_a = np.concatenate(ev_kind)[order]
-        row_a = np.concatenate(ev_row)[order]
-        tick_s = tick_a[order]
-        tr_recv = TR['receiver']
-        tr_send = TR['sender']
-        done_acks: set[int] = set()
+class _JobReplay:
+    """The jobs replayed through the bag's events: who holds each, in flight, completed.
 
-        def accept(row: int) -> None:
-            done_acks.add(row)
-            r = tr_pos.get(int(akey[row]))
-            for j in jobs_of.get(r, ()) if r is not None else ():
-                k = index.get(j)
-                if k is not None:
-                    holder[k] = int(tr_recv[r])
-                    in_flight[k] = -1
+    Per job (index k, in the order of ``Run.arrived_jobs``): ``holder`` the agent that holds
+    it, ``in_flight`` the transfer (row of ``tr.sent``) carrying it (-1: none),
+    ``completed`` how many times it was completed, by whom and when first.
+    """
 
-        # (job, receiver) -> its accepted transfers: an agent that took a job in and sent
-        # it on (or completed it) within one tick, or whose tick lags, has events in an
+    def __init__(self, run: Run, jobs: ArrivedJobs, tr: _Transfers, found: _Findings) -> None:
+        self.tr = tr
+        self.completions = run.completions
+        self.found = found
+        self.index = {int(j): k for k, j in enumerate(jobs['id'].tolist())}
+        J = len(jobs['id'])
+        self.holder = jobs['agent'].copy()
+        self.in_flight = np.full(J, -1, dtype=np.int64)
+        self.completed = np.zeros(J, dtype=np.int64)
+        self.completed_by = np.full(J, -1, dtype=np.int64)
+        self.completed_tick = np.full(J, -1, dtype=np.int64)
+        self._accepted: set[int] = set()   # acks applied
+        # (job, receiver) -> its accepted transfers (acks): an agent that took a job in and
+        # sent it on (or completed it) within one tick, or whose tick lags, has events in an
         # order the ticks do not show; its acceptance comes first
-        accepted_into: dict[tuple[int, int], list[int]] = {}
-        for row in np.flatnonzero(first['accepted'] == 1).tolist():
-            r = tr_pos.get(int(akey[row]))
-            for j in jobs_of.get(r, ()) if r is not None else ():
-                accepted_into.setdefault((j, int(tr_recv[r])), []).append(row)
+        self._accepted_into: dict[tuple[int, int], list[int]] = {}
+        for ack in np.flatnonzero(tr.acks['accepted'] == 1).tolist():
+            r = tr.row_of_ack(ack)
+            if r is None:
+                continue
+            for j in tr.jobs_of.get(r, []):
+                self._accepted_into.setdefault((j, int(tr.sent['receiver'][r])), []).append(ack)
 
-        def early(j: int, agent: int) -> None:
-            for row in accepted_into.get((j, agent), ()):
-                if row not in done_acks:
-                    accept(row)
-                    return
-        for kind, row, t in zip(kind_a.tolist(), row_a.tolist(), tick_s.tolist()):
-            if kind == 0:      # a transfer sent: its jobs leave the sender's queue
-                s = int(tr_send[row])
-                for j in jobs_of.get(row, ()):
-                    k = index.get(j)
-                    if k is None:
-                        note('from_nowhere', f'job {j}: in transfer {int(TR["transfer_id"][row])}'
-                             f' of agent {s} at tick {t}, but it never arrived')
-                        continue
-                    if holder[k] != s:
-                        early(j, s)
-                    if holder[k] != s or completed[k]:
-                        note('moved_by_non_holder',
-                             f'job {j}: sent by agent {s} at tick {t}, held by agent '
-                             f'{int(holder[k])}' + (' (already completed)' if completed[k]
-                                                    else ''))
-                    in_flight[k] = row
-            elif kind == 1:    # the first accepted ack: the jobs are in the receiver's queue
-                if row not in done_acks:
-                    accept(row)
-            else:              # a completion
-                a, j = int(C['agent'][row]), int(C['id'][row])
-                k = index.get(j)
-                if k is None:
-                    note('from_nowhere', f'job {j}: completed by agent {a} at tick {t}, but '
-                         'it never arrived')
-                    continue
-                if holder[k] != a or in_flight[k] >= 0:
-                    early(j, a)
-                completed[k] += 1
-                if completed[k] > 1:
-                    note('double_completion', f'job {j}: completed again by agent {a} at tick '
-                         f'{t} (first by agent {int(completed_by[k])} at tick '
-                         f'{int(completed_tick[k])})')
-                    continue
-                if holder[k] != a or in_flight[k] >= 0:
-                    note('wrong_agent', f'job {j}: completed by agent {a} at tick {t}, but '
-                         f'held by agent {int(holder[k])}'
-                         + (' (in flight)' if in_flight[k] >= 0 else ''))
-                completed_by[k], completed_tick[k] = a, t
-    # refused transfers: the jobs go back to the sender
-    refused = np.zeros(0, dtype=np.int64)
-    if len(first['sender']):
-        refused = np.flatnonzero(first['accepted'] == 0)
-        for row in refused.tolist():
-            r = tr_pos.get(int(akey[row]))
-            for j in jobs_of.get(r, ()) if r is not None else ():
-                k = index.get(j)
-                if k is not None and in_flight[k] == r:
-                    in_flight[k] = -1
+    def replay(self) -> None:
+        """Every event of the bag in order, then the refused transfers' jobs returned."""
+        for kind, row, tick in _events(self.tr, self.completions):
+            if kind == SEND:
+                self.send(row, tick)
+            elif kind == ACCEPT:
+                if row not in self._accepted:
+                    self.accept(row)
+            else:
+                self.complete(row, tick)
 
+    def send(self, row: int, tick: int) -> None:
+        """A transfer sent: its jobs leave the sender's queue."""
+        s = int(self.tr.sent['sender'][row])
+        for j in self.tr.jobs_of.get(row, []):
+            k = self.index.get(j)
+            if k is None:
+                self.found.note('from_nowhere', f'job {j}: in transfer '
+                                f'{int(self.tr.sent["transfer_id"][row])} of agent {s} at tick '
+                                f'{tick}, but it never arrived')
+                continue
+            if self.holder[k] != s:
+                self._accept_early(j, s)
+            if self.holder[k] != s or self.completed[k]:
+                self.found.note('moved_by_non_holder',
+                                f'job {j}: sent by agent {s} at tick {tick}, held by agent '
+                                f'{int(self.holder[k])}'
+                                + (' (already completed)' if self.completed[k] else ''))
+            self.in_flight[k] = row
+
+    def accept(self, ack: int) -> None:
+        """The first accepted ack of a transfer: its jobs are in the receiver's queue."""
+        self._accepted.add(ack)
+        r = self.tr.row_of_ack(ack)
+        if r is None:
+            return
+        for j in self.tr.jobs_of.get(r, []):
+            k = self.index.get(j)
+            if k is not None:
+                self.holder[k] = int(self.tr.sent['receiver'][r])
+                self.in_flight[k] = -1
+
+    def _accept_early(self, job: int, agent: int) -> None:
+        """Apply the first pending acceptance of ``job`` by ``agent`` (it acts on the job)."""
+        for ack in self._accepted_into.get((job, agent), ()):
+            if ack not in self._accepted:
+                self.accept(ack)
+                return
+
+    def complete(self, row: int, tick: int) -> None:
+        """A completion (row of Run.completions)."""
+        a, j = int(self.completions['agent'][row]), int(self.completions['id'][row])
+        k = self.index.get(j)
+        if k is None:
+            self.found.note('from_nowhere', f'job {j}: completed by agent {a} at tick {tick}, '
+                            'but it never arrived')
+            return
+        if self.holder[k] != a or self.in_flight[k] >= 0:
+            self._accept_early(j, a)
+        self.completed[k] += 1
+        if self.completed[k] > 1:
+            self.found.note('double_completion', f'job {j}: completed again by agent {a} at '
+                            f'tick {tick} (first by agent {int(self.completed_by[k])} at tick '
+                            f'{int(self.completed_tick[k])})')
+            return
+        if self.holder[k] != a or self.in_flight[k] >= 0:
+            self.found.note('wrong_agent', f'job {j}: completed by agent {a} at tick {tick}, '
+                            f'but held by agent {int(self.holder[k])}'
+                            + (' (in flight)' if self.in_flight[k] >= 0 else ''))
+        self.completed_by[k], self.completed_tick[k] = a, tick
+
+    def return_refused(self) -> np.ndarray:
+        """Refused transfers: their jobs go back to the sender; the refusing acks' rows."""
+        A = self.tr.acks
+        if not len(A['sender']):
+            return np.zeros(0, dtype=np.int64)
+        refused = np.flatnonzero(A['accepted'] == 0)
+        for ack in refused.tolist():
+            r = self.tr.row_of_ack(ack)
+            if r is None:
+                continue
+            for j in self.tr.jobs_of.get(r, []):
+                k = self.index.get(j)
+                if k is not None and self.in_flight[k] == r:
+                    self.in_flight[k] = -1
+        return refused
+
+    @property
+    def queued_end(self) -> np.ndarray:
+        """Per job: in a queue at the end (neither completed nor in flight)."""
+        return (self.completed == 0) & (self.in_flight < 0)
+
+    @property
+    def in_flight_end(self) -> np.ndarray:
+        return (self.completed == 0) & (self.in_flight >= 0)
+
+
+def _duplicate_ids(jid: np.ndarray, max_listed: int) -> list[str]:
+    """Problems: job ids that arrived more than once (they must be unique)."""
+    uid, cnt = np.unique(jid, return_counts=True)
+    return [f'job {int(j)}: arrived {int(cnt[uid == j][0])} times'
+            for j in uid[cnt > 1][:max_listed]]
+
+
+def _job_ledger(run: Run, max_listed: int) -> JobLedger:
+    jobs = run.arrived_jobs
+    problems = _duplicate_ids(jobs['id'], max_listed)
+    tr = _Transfers(run)
+    problems += tr.unknown_acks(max_listed)
+    found = _Findings(max_listed)
+    replay = _JobReplay(run, jobs, tr, found)
+    replay.replay()
+    refused = replay.return_refused()
     # per agent: reconstructed against the last LoadStamped
-    per_agent = _cross_check(run, jobs, index, first, akey, tr_pos, jobs_of)
-    gaps = _missing_messages(run, first)
+    per_agent = _cross_check(run, jobs, tr)
+    gaps = _missing_messages(run, tr.acks)
     incomplete = bool(gaps['missing_transfers'] or gaps['missing_batches'])
     if incomplete:
         problems.insert(0, gaps['text'])
+    unverified = _check_last_reports(run, jobs, replay, per_agent, incomplete, problems)
+    queued_end, in_flight_end = replay.queued_end, replay.in_flight_end
+    lost = found.counts['lost']
+    completed, in_flight = int((replay.completed > 0).sum()), int(in_flight_end.sum())
+    queued = int(queued_end.sum()) - lost
+    status: LedgerStatus = {
+        'arrived': len(jobs['id']), 'initial': int(jobs['initial'].sum()),
+        'new': int((~jobs['initial']).sum()), 'completed': completed, 'in_flight': in_flight,
+        'queued': queued, 'accounted': completed + in_flight + queued + lost}
+    holder = replay.holder
+    return {
+        'kind': 'jobs', 'mode': 'jobs', 'balanced': bool(not found.any() and not problems),
+        'status': status,
+        'bag_complete': not (gaps['missing_transfers'] or gaps['missing_batches']
+                             or len(jobs['acks_inferred'])),
+        'arrival_acks_inferred': int(len(jobs['acks_inferred'])),
+        'unverified': unverified,
+        # per agent at the end of the bag: jobs it holds queued, and in its pending transfers
+        'held_at_end': [{'agent': i, 'queued': int((queued_end & (holder == i)).sum()),
+                         'in_flight_from': int((in_flight_end & (holder == i)).sum())}
+                        for i in range(run.n)],
+        'missing': gaps,
+        'counts': found.counts, 'listed': found.listed, 'problems': problems,
+        'per_agent': per_agent, 'transfers': tr.counts(run, refused),
+        'arrival_batches': {'sent': int(len(run.arrivals['batch_id'])),
+                            'acked': int(len(np.unique(run.arrival_acks['batch_id']))),
+                            'unacked': int(len(np.setdiff1d(run.arrivals['batch_id'],
+                                                            run.arrival_acks['batch_id'])))},
+    }
+
+
+def _check_last_reports(run: Run, jobs: ArrivedJobs, replay: _JobReplay,
+                        per_agent: list[AgentCheck], incomplete: bool,
+                        problems: list[str]) -> list[str]:
+    """The agents' last reports against the replay: lost jobs, jobs from nowhere, pending
+    counts out of bounds (``replay.found``, ``problems``); returns the reports not checked.
+
+    An agent that stopped publishing before the end (killed) may have reported, in its last
+    LoadStamped, jobs it applied but never committed nor acknowledged (their senders still
+    hold them): its last report is not checked against the bag.
+    """
     why = ' (the bag is incomplete: probably moved by a transfer missing from it)' \
         if incomplete else ''
-    queued_end = (completed == 0) & (in_flight < 0)
-    # an agent that stopped publishing before the end (killed) may have reported, in its
-    # last LoadStamped, jobs it applied but never committed nor acknowledged (their senders
-    # still hold them): its last report is not checked against the bag
     stopped = {a['agent'] for a in per_agent if a['tick'] is not None
                and a['tick'] < run.ticks - 1}
     unverified = [f'agent {a["agent"]}: stopped at tick {a["tick"]} (of {run.ticks}); its '
@@ -249,70 +513,44 @@ def _job_ledger(run: Run, max_listed: int) -> dict[str, Any]:
                   if a['agent'] in stopped and not a['ok']]
     checked = [a for a in per_agent if a['agent'] not in stopped]
     for a in checked:
-        short = a['reconstructed_queued'] - a['reported_queued']
-        if a['reported_queued'] is None or short <= 0:
-            continue
-        # lost: the agent reports fewer jobs than the bag gives it; the candidates are the
-        # jobs it holds at the end that FIFO would have served first (arrived earliest)
-        cand = np.flatnonzero(queued_end & (holder == a['agent']))
-        cand = cand[np.argsort(jobs['tick'][cand], kind='stable')][:short]
-        for k in cand.tolist():
-            note('lost', f'job {int(jid[k])}: arrived at agent {int(jobs["agent"][k])} at '
-                 f'tick {int(jobs["tick"][k])}, held by agent {a["agent"]}, neither completed '
-                 f'nor in flight nor in its queue (agent {a["agent"]} reports '
-                 f'{a["reported_queued"]} jobs queued, the bag gives '
-                 f'{a["reconstructed_queued"]}){why}')
+        _lost_jobs(a, jobs, replay, why)
     for a in checked:
-        extra = a['reported_queued'] - a['reconstructed_queued'] \
-            if a['reported_queued'] is not None else 0
+        rep = a['reported_queued']
+        extra = rep - a['reconstructed_queued'] if rep is not None else 0
         if extra > 0:
-            note('from_nowhere', f'agent {a["agent"]}: reports {a["reported_queued"]} jobs '
-                 f'queued at tick {a["tick"]}, the bag accounts for '
-                 f'{a["reconstructed_queued"]} ({extra} from nowhere)')
-    pend_bad = [a for a in checked if not a['pending_ok']]
-    for a in pend_bad:
-        problems.append(f'agent {a["agent"]}: reports {a["reported_pending"]} transfers pending '
-                        f'at tick {a["tick"]}, the bag gives {a["pending_low"]}..'
-                        f'{a["pending_high"]}')
-    status = {
-        'arrived': J, 'initial': int(jobs['initial'].sum()),
-        'new': int((~jobs['initial']).sum()),
-        'completed': int((completed > 0).sum()),
-        'in_flight': int(((completed == 0) & (in_flight >= 0)).sum()),
-        'queued': int(queued_end.sum()) - counts['lost'],
-    }
-    status['accounted'] = status['completed'] + status['in_flight'] + status['queued'] \
-        + counts['lost']
-    balanced = not any(counts.values()) and not problems
-    return {
-        'kind': 'jobs', 'mode': 'jobs', 'balanced': bool(balanced), 'status': status,
-        'bag_complete': not (gaps['missing_transfers'] or gaps['missing_batches']
-                             or len(jobs['acks_inferred'])),
-        'arrival_acks_inferred': int(len(jobs['acks_inferred'])),
-        'unverified': unverified,
-        # per agent at the end of the bag: jobs it holds queued, and in its pending transfers
-        'held_at_end': [{'agent': i, 'queued': int((queued_end & (holder == i)).sum()),
-                         'in_flight_from': int(((completed == 0) & (in_flight >= 0)
-                                                & (holder == i)).sum())}
-                        for i in range(run.n)],
-        'missing': gaps,
-        'counts': counts, 'listed': listed, 'problems': problems, 'per_agent': per_agent,
-        'transfers': {'sent': int(len(TR['sender'])),
-                      'copies': int(TR['copies'].sum()) if len(TR['copies']) else 0,
-                      'accepted': int((first['accepted'] == 1).sum()),
-                      'refused': int(len(refused)),
-                      'acks_total': int(len(run.acks['sender'])),
-                      'jobs_moved': int(sum(len(jobs_of.get(tr_pos.get(int(k), -1), ()))
-                                            for k in akey[first['accepted'] == 1].tolist()))},
-        'arrival_batches': {'sent': int(len(run.arrivals['batch_id'])),
-                            'acked': int(len(np.unique(run.arrival_acks['batch_id']))),
-                            'unacked': int(len(np.setdiff1d(run.arrivals['batch_id'],
-                                                            run.arrival_acks['batch_id'])))},
-    }
+            replay.found.note('from_nowhere', f'agent {a["agent"]}: reports {rep} jobs queued '
+                              f'at tick {a["tick"]}, the bag accounts for '
+                              f'{a["reconstructed_queued"]} ({extra} from nowhere)')
+    for a in checked:
+        if not a['pending_ok']:
+            problems.append(f'agent {a["agent"]}: reports {a["reported_pending"]} transfers '
+                            f'pending at tick {a["tick"]}, the bag gives {a["pending_low"]}..'
+                            f'{a["pending_high"]}')
+    return unverified
+
+
+def _lost_jobs(a: AgentCheck, jobs: ArrivedJobs, replay: _JobReplay, why: str) -> None:
+    """Lost: the agent reports fewer jobs than the bag gives it; the candidates are the jobs
+    it holds at the end that FIFO would have served first (arrived earliest)."""
+    rep = a['reported_queued']
+    if rep is None:
+        return
+    short = a['reconstructed_queued'] - rep
+    if short <= 0:
+        return
+    cand = np.flatnonzero(replay.queued_end & (replay.holder == a['agent']))
+    cand = cand[np.argsort(jobs['tick'][cand], kind='stable')][:short]
+    for k in cand.tolist():
+        replay.found.note(
+            'lost', f'job {int(jobs["id"][k])}: arrived at agent {int(jobs["agent"][k])} at '
+            f'tick {int(jobs["tick"][k])}, held by agent {a["agent"]}, neither completed nor in '
+            f'flight nor in its queue (agent {a["agent"]} reports {rep} jobs queued, the bag '
+            f'gives {a["reconstructed_queued"]}){why}')
 
 
 def _ranges(ids: list[int]) -> str:
-    out, k = [], 0
+    out: list[str] = []
+    k = 0
     while k < len(ids):
         j = k
         while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
@@ -322,10 +560,11 @@ def _ranges(ids: list[int]) -> str:
     return ','.join(out)
 
 
-def _missing_messages(run: Run, first: dict[str, np.ndarray]) -> dict[str, Any]:
+def _missing_messages(run: Run, first: dict[str, np.ndarray]) -> MissingMessages:
     """JobTransfer and JobArrivals missing from the bag (ids are 0, 1, .. per sender / run)."""
     TR = run.transfers
-    parts, total = [], 0
+    parts: list[str] = []
+    total = 0
     for s in sorted(set(TR['sender'].tolist()) | set(first['sender'].tolist())):
         have = set(TR['transfer_id'][TR['sender'] == s].tolist())
         acked = set(first['transfer_id'][first['sender'] == s].tolist())
@@ -351,27 +590,20 @@ def _missing_messages(run: Run, first: dict[str, np.ndarray]) -> dict[str, Any]:
             'transfers_by_sender': parts, 'batch_ids': miss_b[:1000], 'text': text}
 
 
-def _cross_check(run: Run, jobs: dict[str, np.ndarray], index: dict[int, int],
-                 first: dict[str, np.ndarray], akey: np.ndarray, tr_pos: dict[int, int],
-                 jobs_of: dict[int, list[int]]) -> list[dict[str, Any]]:
+def _cross_check(run: Run, jobs: ArrivedJobs, tr: _Transfers) -> list[AgentCheck]:
     """Per agent: jobs queued and transfers pending rebuilt from the bag at its last LoadStamped.
 
     Every term is an event of the agent itself, before its LoadStamped (its tick or, for
     acks it sent, its own clock), so the count is exact; the pending count is bounded by
     the acks stamped before / after (the sender hears an ack after it is stamped).
     """
-    n = run.n
     last = _last_rows(run)
-    out = []
-    TR = run.transfers
-    C = run.completions
-    arr_acks = run.arrival_acks
     A = run.arrivals
     batch_size = np.bincount(A['job_batch'], minlength=len(A['batch_id'])) \
         if len(A['batch_id']) else np.zeros(0, dtype=np.int64)
     batch_row = {int(b): r for r, b in enumerate(A['batch_id'].tolist())}
-    init = jobs['initial']
-    for i in range(n):
+    out: list[AgentCheck] = []
+    for i in range(run.n):
         t = int(last[i])
         if t < 0:
             out.append({'agent': i, 'tick': None, 'reported_queued': None,
@@ -379,44 +611,9 @@ def _cross_check(run: Run, jobs: dict[str, np.ndarray], index: dict[int, int],
                         'pending_low': 0, 'pending_high': 0, 'pending_ok': True, 'ok': False})
             continue
         stamp = int(run.stamp_ns[t, i])
-        q = int(np.sum(init & (jobs['agent'] == i)))
-        # arrival batches applied before the LoadStamped (first ack of each batch)
-        sel = (arr_acks['agent'] == i) & (arr_acks['stamp_ns'] < stamp)
-        for b in np.unique(arr_acks['batch_id'][sel]).tolist():
-            r = batch_row.get(b)
-            if r is not None:
-                q += int(batch_size[r])
-        # batches applied whose ack the bag misses: by their tick
-        for r in jobs['acks_inferred'].tolist():
-            if int(A['target'][r]) == i and int(A['tick'][r]) <= t:
-                q += int(batch_size[r])
-        # transfers received (first accepted ack by i, stamped before)
-        recv = (first['receiver'] == i) & (first['accepted'] == 1) & \
-            (first['stamp_ns'] < stamp)
-        for k in akey[recv].tolist():
-            r = tr_pos.get(int(k))
-            q += len(jobs_of.get(r, ())) if r is not None else int(
-                first['job_count'][akey == k][0])
-        # transfers sent in ticks < t leave the queue (a refused one comes back)
-        sent = np.flatnonzero((TR['sender'] == i) & (TR['tick'] < t))
-        q -= sum(len(jobs_of.get(r, ())) for r in sent.tolist())
-        acked_before = set()
-        acked_after = set()
-        for r in sent.tolist():
-            k = int(TR['sender'][r]) * (1 << 40) + int(TR['transfer_id'][r])
-            hit = np.flatnonzero(akey == k)
-            if hit.size:
-                a = hit[0]
-                if first['stamp_ns'][a] < stamp:
-                    acked_before.add(r)
-                    if first['accepted'][a] == 0:
-                        q += len(jobs_of.get(r, ()))
-                else:
-                    acked_after.add(r)
-        q -= int(np.sum((C['agent'] == i) & (C['tick'] < t)))
-        unacked = len(sent) - len(acked_before) - len(acked_after)
-        low = unacked + len(acked_after)
-        high = low + len(acked_before)
+        taken = _jobs_taken_in(run, jobs, tr, (batch_size, batch_row), i, t, stamp)
+        left, low, high = _jobs_sent_out(run, tr, i, t, stamp)
+        q = taken - left
         rq = run.loads['jobs_queued'][t, i]
         rp = run.loads['transfers_pending'][t, i]
         rep_q = int(rq) if not math.isnan(rq) else None
@@ -427,3 +624,60 @@ def _cross_check(run: Run, jobs: dict[str, np.ndarray], index: dict[int, int],
                     'pending_low': int(low), 'pending_high': int(high),
                     'pending_ok': bool(pend_ok), 'ok': bool(rep_q == q and pend_ok)})
     return out
+
+
+def _jobs_taken_in(run: Run, jobs: ArrivedJobs, tr: _Transfers,
+                   batches: tuple[np.ndarray, dict[int, int]], i: int, t: int,
+                   stamp: int) -> int:
+    """Jobs agent i took in before its LoadStamped of tick t (stamped ``stamp``); ``batches``:
+    the size of each arrival batch (row of Run.arrivals) and the row of each batch id."""
+    A, arr_acks, first = run.arrivals, run.arrival_acks, tr.acks
+    batch_size, batch_row = batches
+    q = int(np.sum(jobs['initial'] & (jobs['agent'] == i)))
+    # arrival batches applied before the LoadStamped (first ack of each batch)
+    sel = (arr_acks['agent'] == i) & (arr_acks['stamp_ns'] < stamp)
+    for b in np.unique(arr_acks['batch_id'][sel]).tolist():
+        r = batch_row.get(b)
+        if r is not None:
+            q += int(batch_size[r])
+    # batches applied whose ack the bag misses: by their tick
+    for r in jobs['acks_inferred'].tolist():
+        if int(A['target'][r]) == i and int(A['tick'][r]) <= t:
+            q += int(batch_size[r])
+    # transfers received (first accepted ack by i, stamped before)
+    recv = (first['receiver'] == i) & (first['accepted'] == 1) & (first['stamp_ns'] < stamp)
+    akey = tr.ack_key
+    for k in akey[recv].tolist():
+        row = tr.row_of.get(int(k))
+        q += len(tr.jobs_of.get(row, ())) if row is not None else int(
+            first['job_count'][akey == k][0])
+    return q
+
+
+def _jobs_sent_out(run: Run, tr: _Transfers, i: int, t: int,
+                   stamp: int) -> tuple[int, int, int]:
+    """Jobs that left agent i's queue before its LoadStamped of tick t: sent in ticks < t
+    (a refused one, its refusal stamped before, comes back) or completed; and the bounds of
+    its pending transfers (low, high)."""
+    TR, first, akey = tr.sent, tr.acks, tr.ack_key
+    sent = np.flatnonzero((TR['sender'] == i) & (TR['tick'] < t))
+    left = sum(len(tr.jobs_of.get(r, ())) for r in sent.tolist())
+    acked_before = set()
+    acked_after = set()
+    for r in sent.tolist():
+        k = int(TR['sender'][r]) * (1 << 40) + int(TR['transfer_id'][r])
+        hit = np.flatnonzero(akey == k)
+        if hit.size:
+            a = hit[0]
+            if first['stamp_ns'][a] < stamp:
+                acked_before.add(r)
+                if first['accepted'][a] == 0:
+                    left -= len(tr.jobs_of.get(r, ()))
+            else:
+                acked_after.add(r)
+    C = run.completions
+    left += int(np.sum((C['agent'] == i) & (C['tick'] < t)))
+    unacked = len(sent) - len(acked_before) - len(acked_after)
+    low = unacked + len(acked_after)
+    high = low + len(acked_before)
+    return left, low, high
