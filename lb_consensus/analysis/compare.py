@@ -4,20 +4,138 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from typing import Any, Mapping, TypedDict
 
 import numpy as np
 
 from lb_consensus.core import measures, theory
 from lb_consensus.core.scenario import Scenario, ScenarioError
+from lb_consensus.analysis.estimates import Estimates, NominalNoise
+from lb_consensus.analysis.metrics import Metrics
 from lb_consensus.analysis.run import MIN_LINK_SAMPLES, Run
 
-__all__ = ['estimated_scenario', 'compare_theory']
+__all__ = ['A3Assumption', 'Assumption', 'Assumptions', 'Comparison', 'DelayAssumption',
+           'Distance', 'LinkAssumption', 'ModelComparison', 'Models', 'NoiseAssumption',
+           'StepAssumption', 'TimeToEps', 'TimesToEps', 'compare_theory', 'estimated_scenario']
+
+
+# -- the results ----------------------------------------------------------------------------
+
+class Distance(TypedDict):
+    """||x_t - xbar(tau_t)||^2 of the measured loads to an averaged model's trajectory."""
+
+    max: float
+    tick_of_max: int
+    final: float
+    mean: float
+    mean_first_half: float
+    mean_second_half: float
+    slope_per_tick: float
+    trend: str                        # 'growing', 'shrinking' or 'flat'
+    series: np.ndarray                # (T,)
+    disagreement_max: float           # the same without the common level
+    disagreement_final: float
+    disagreement_series: np.ndarray
+    level_offset_final: float
+
+
+class TimeToEps(TypedDict):
+    """The paper's T(eps) for one variant (from the theory report)."""
+
+    T_tau: float | None
+    T_ticks: float | None
+    T_first_tick: int | None
+    T33_ticks: float | None
+
+
+class TimesToEps(TypedDict):
+    printed: TimeToEps | None         # x* = mean x0
+    protocol: TimeToEps | None        # x* of the Lemma
+
+
+class ModelComparison(TypedDict, total=False):
+    """The run against one averaged model; ``error`` / ``theory_error`` when one part failed.
+
+    ``theory`` is the theory report (``lb_consensus.core.theory.analyse``), ``a3`` and the
+    values of ``step_condition`` (per variant) are parts of it.
+    """
+
+    trajectory: np.ndarray            # (T, n) averaged loads
+    distance: Distance
+    averaged_time_to_eps: dict[str, int | None]   # str(eps) ->
+    error: str
+    theory: Mapping[str, Any]
+    T: dict[str, TimesToEps]          # str(eps) ->
+    abs_re_lambda2: dict[str, Any]    # variant ->
+    step_condition: dict[str, Mapping[str, Any]]  # variant ->
+    a3: Mapping[str, Any]
+    theory_error: str
+
+
+class Models(TypedDict):
+    nominal: ModelComparison          # the scenario in the bag
+    estimated: ModelComparison        # the scenario rebuilt from the estimates
+
+
+class Assumption(TypedDict):
+    """One of the paper's assumptions: holds (None: not checked) and how it was checked."""
+
+    holds: bool | None
+    text: str
+
+
+class NoiseAssumption(Assumption):
+    nominal: NominalNoise
+    empirical_centred_z: float | None
+    empirical_holds: bool | None
+
+
+class LinkAssumption(Assumption):
+    max_abs_z_frequency: float | None
+
+
+class DelayAssumption(Assumption):
+    observed_max: int | None
+    dmax: int
+
+
+class A3Assumption(Assumption):
+    estimated_holds: bool | None
+    root: int | None
+
+
+class StepAssumption(Assumption):
+    alpha: float | None
+    bound: float | None
+
+
+class Assumptions(TypedDict):
+    """A1-A3 and the step condition; ``inside``: none of them violated."""
+
+    A1: Assumption
+    A2a: NoiseAssumption
+    A2b: LinkAssumption
+    A2c: Assumption
+    A2d: DelayAssumption
+    A3: A3Assumption
+    step: StepAssumption
+    inside: bool
+
+
+class Comparison(TypedDict):
+    """The run against the averaged models and the paper's T(eps)."""
+
+    eps: list[float]
+    models: Models
+    measured_time_to_eps: dict[str, int | None]   # str(eps) ->
+    mean_square_floor: float
+    x0_mismatch: float | None
+    assumptions: Assumptions
 
 
 # -- the averaged model from the estimates --------------------------------------------------
 
-def estimated_scenario(run: Run, est: dict[str, Any]) -> Scenario:
+def estimated_scenario(run: Run, est: Estimates) -> Scenario:
     """The scenario with link probabilities and delay probabilities from the bag."""
     scen = run.scenario
     links = scen.links
@@ -27,8 +145,9 @@ def estimated_scenario(run: Run, est: dict[str, Any]) -> Scenario:
         links = replace(links, probabilities=freq)
     meas = scen.measurement
     de = est['delays']
-    if de.get('p_k'):
-        pk = tuple(de['p_k'])
+    p_k = de['p_k']
+    if p_k:
+        pk = tuple(p_k)
         overrides = tuple((e['source'], e['target'], tuple(e['p_k'])) for e in de['per_link']
                           if e['samples'] >= MIN_LINK_SAMPLES and len(e['p_k']) == len(pk))
         meas = replace(meas, delay_probabilities=pk, link_delay_probabilities=overrides)
@@ -38,7 +157,7 @@ def estimated_scenario(run: Run, est: dict[str, Any]) -> Scenario:
     return replace(scen, name=scen.name + ' (estimated)', links=links, measurement=meas)
 
 
-def _distance(x: np.ndarray, avg: np.ndarray) -> dict[str, Any]:
+def _distance(x: np.ndarray, avg: np.ndarray) -> Distance:
     d2 = ((x - avg) ** 2).sum(axis=1)
     # the same without the common level: how far the disagreement is from the model's
     dc = (((x - x.mean(axis=1, keepdims=True)) - (avg - avg.mean(axis=1, keepdims=True)))
@@ -60,90 +179,107 @@ def _distance(x: np.ndarray, avg: np.ndarray) -> dict[str, Any]:
             'level_offset_final': float(x[-1].mean() - avg[-1].mean())}
 
 
-def compare_theory(run: Run, met: dict[str, Any], est: dict[str, Any],
-                   eps: tuple[float, ...] = (0.1, 1.0)) -> dict[str, Any]:
+def compare_theory(run: Run, met: Metrics, est: Estimates,
+                   eps: tuple[float, ...] = (0.1, 1.0)) -> Comparison:
     """Measured against the averaged models (nominal and estimated) and the paper's T(eps)."""
     x = met['x']
     T = run.ticks
-    models = {'nominal': run.scenario, 'estimated': estimated_scenario(run, est)}
-    out: dict[str, Any] = {'eps': list(eps), 'models': {}}
-    for name, scen in models.items():
-        entry: dict[str, Any] = {}
-        try:
-            avg = theory.averaged_trajectory(scen, T - 1, kind='discrete', variant='protocol')
-            entry['trajectory'] = avg
-            entry['distance'] = _distance(x, avg)
-            entry['averaged_time_to_eps'] = {
-                str(e): measures.measured_time_to_consensus(avg, e) for e in eps}
-        except (ScenarioError, ValueError, np.linalg.LinAlgError) as err:
-            entry['error'] = str(err).splitlines()[0]
-        try:
-            rep = theory.analyse(scen, eps=eps)
-            entry['theory'] = rep
-            entry['T'] = {}
-            for e in eps:
-                row = {}
-                for variant, star in (('printed', 'mean_x0'), ('protocol', 'lemma')):
-                    hit = next((r for r in rep['variants'][variant]['T']
-                                if r['eps'] == e and r['x_star'] == star), None)
-                    row[variant] = None if hit is None else {
-                        'T_tau': hit['T_tau'], 'T_ticks': hit['T_ticks'],
-                        'T_first_tick': hit['T_first_tick'], 'T33_ticks': hit['T33_ticks']}
-                entry['T'][str(e)] = row
-            entry['abs_re_lambda2'] = {v: rep['variants'][v]['abs_re_lambda2']
-                                       for v in ('printed', 'protocol')}
-            entry['step_condition'] = {v: rep['variants'][v]['step_condition']
-                                       for v in ('printed', 'protocol')}
-            entry['a3'] = rep['a3']
-        except (ScenarioError, ValueError, np.linalg.LinAlgError) as err:
-            entry['theory_error'] = str(err).splitlines()[0]
-        out['models'][name] = entry
-    out['measured_time_to_eps'] = {str(e): measures.measured_time_to_consensus(x, e) for e in eps}
-    out['mean_square_floor'] = measures.mean_square_floor(x, tail=min(50, T))
+    scenarios = (run.scenario, estimated_scenario(run, est))
+    models: Models = {'nominal': _model(x, scenarios[0], T, eps),
+                      'estimated': _model(x, scenarios[1], T, eps)}
     x0 = theory.initial_loads(run.scenario)
-    out['x0_mismatch'] = float(np.abs(x[0] - x0).max()) if T else None
-    out['assumptions'] = _assumptions(run, est, out)
-    return out
+    return {
+        'eps': list(eps), 'models': models,
+        'measured_time_to_eps': {str(e): measures.measured_time_to_consensus(x, e)
+                                 for e in eps},
+        'mean_square_floor': measures.mean_square_floor(x, tail=min(50, T)),
+        'x0_mismatch': float(np.abs(x[0] - x0).max()) if T else None,
+        'assumptions': _assumptions(run, est, models),
+    }
 
 
-def _assumptions(run: Run, est: dict[str, Any], cmp: dict[str, Any]) -> dict[str, Any]:
+def _model(x: np.ndarray, scen: Scenario, T: int, eps: tuple[float, ...]) -> ModelComparison:
+    """The run's loads ``x`` against the averaged model of ``scen`` and its theory report."""
+    entry: ModelComparison = {}
+    try:
+        avg = theory.averaged_trajectory(scen, T - 1, kind='discrete', variant='protocol')
+        entry['trajectory'] = avg
+        entry['distance'] = _distance(x, avg)
+        entry['averaged_time_to_eps'] = {
+            str(e): measures.measured_time_to_consensus(avg, e) for e in eps}
+    except (ScenarioError, ValueError, np.linalg.LinAlgError) as err:
+        entry['error'] = str(err).splitlines()[0]
+    try:
+        rep: Mapping[str, Any] = theory.analyse(scen, eps=eps)
+        entry['theory'] = rep
+        entry['T'] = {}
+        for e in eps:
+            entry['T'][str(e)] = {'printed': _time_to_eps(rep, e, 'printed', 'mean_x0'),
+                                  'protocol': _time_to_eps(rep, e, 'protocol', 'lemma')}
+        entry['abs_re_lambda2'] = {v: rep['variants'][v]['abs_re_lambda2']
+                                   for v in ('printed', 'protocol')}
+        entry['step_condition'] = {v: rep['variants'][v]['step_condition']
+                                   for v in ('printed', 'protocol')}
+        entry['a3'] = rep['a3']
+    except (ScenarioError, ValueError, np.linalg.LinAlgError) as err:
+        entry['theory_error'] = str(err).splitlines()[0]
+    return entry
+
+
+def _time_to_eps(rep: Mapping[str, Any], e: float, variant: str,
+                 star: str) -> TimeToEps | None:
+    """T(eps) of a variant of the theory report with the given x* (None: not in it)."""
+    hit = next((r for r in rep['variants'][variant]['T']
+                if r['eps'] == e and r['x_star'] == star), None)
+    return None if hit is None else {
+        'T_tau': hit['T_tau'], 'T_ticks': hit['T_ticks'],
+        'T_first_tick': hit['T_first_tick'], 'T33_ticks': hit['T33_ticks']}
+
+
+def _assumptions(run: Run, est: Estimates, models: Models) -> Assumptions:
     scen = run.scenario
     noise = est['noise']
     links = est['links']
     delays = est['delays']
-    nom = cmp['models']['nominal']
-    estd = cmp['models']['estimated']
-    a: dict[str, Any] = {}
-    a['A1'] = {'holds': True,
-               'text': ('f(x, u) = u (Lipschitz): the fluid step q += p u' if run.mode == 'paper'
-                        else 'f(x, u) = u up to whole-job rounding of the flows (jobs mode)')}
+    nom = models['nominal']
+    estd = models['estimated']
+    a1: Assumption = {
+        'holds': True,
+        'text': ('f(x, u) = u (Lipschitz): the fluid step q += p u' if run.mode == 'paper'
+                 else 'f(x, u) = u up to whole-job rounding of the flows (jobs mode)')}
     centred = noise.get('centred_z')
-    a['A2a'] = {'holds': scen.measurement.noise in ('none', 'normal', 'uniform'),
-                'nominal': noise['nominal'],
-                'empirical_centred_z': centred,
-                'empirical_holds': None if centred is None else bool(abs(centred) < 4.0),
-                'text': f'noise {scen.measurement.noise} is centred by construction'
-                        + (f'; residual mean z = {centred:.2f}' if centred is not None else '')}
-    ind = links.get('independence') or {}
-    a['A2b'] = {'holds': ind.get('holds'), 'max_abs_z_frequency': links.get('max_abs_z'),
-                'text': ('link appearances: frequencies vs probabilities (max |z| '
-                         f'{links.get("max_abs_z", float("nan")):.2f}), pairwise and lag-1 '
-                         f'correlations within 3/sqrt(N) = {ind.get("bound_3_over_sqrt_N", 0):.3f}'
-                         if ind else 'no TopologyUpdate: not checked')}
-    a['A2c'] = {'holds': True, 'text': f'weights b_ij fixed by rule {scen.protocol.weights!r} '
-                '(deterministic, hence independent)'}
+    a2a: NoiseAssumption = {
+        'holds': scen.measurement.noise in ('none', 'normal', 'uniform'),
+        'nominal': noise['nominal'],
+        'empirical_centred_z': centred,
+        'empirical_holds': None if centred is None else bool(abs(centred) < 4.0),
+        'text': f'noise {scen.measurement.noise} is centred by construction'
+                + (f'; residual mean z = {centred:.2f}' if centred is not None else '')}
+    ind = links.get('independence')
+    a2b: LinkAssumption = {
+        'holds': ind['holds'] if ind else None,
+        'max_abs_z_frequency': links.get('max_abs_z'),
+        'text': ('link appearances: frequencies vs probabilities (max |z| '
+                 f'{links.get("max_abs_z", float("nan")):.2f}), pairwise and lag-1 '
+                 f'correlations within 3/sqrt(N) = {ind["bound_3_over_sqrt_N"]:.3f}'
+                 if ind else 'no TopologyUpdate: not checked')}
+    a2c: Assumption = {'holds': True, 'text': f'weights b_ij fixed by rule '
+                       f'{scen.protocol.weights!r} (deterministic, hence independent)'}
     om = delays.get('observed_max')
-    a['A2d'] = {'holds': None if om is None else bool(om <= scen.measurement.max_delay),
-                'observed_max': om, 'dmax': scen.measurement.max_delay,
-                'text': (f'observed max delay {om} vs dmax {scen.measurement.max_delay}'
-                         if om is not None else 'no LinkDelay: not checked')}
-    a['A3'] = {'holds': nom.get('a3', {}).get('holds'),
-               'estimated_holds': estd.get('a3', {}).get('holds'),
-               'root': nom.get('a3', {}).get('root'),
-               'text': 'spanning tree of E_max and a nonzero A_max entry per link'}
+    a2d: DelayAssumption = {
+        'holds': None if om is None else bool(om <= scen.measurement.max_delay),
+        'observed_max': om, 'dmax': scen.measurement.max_delay,
+        'text': (f'observed max delay {om} vs dmax {scen.measurement.max_delay}'
+                 if om is not None else 'no LinkDelay: not checked')}
+    a3: A3Assumption = {
+        'holds': nom.get('a3', {}).get('holds'),
+        'estimated_holds': estd.get('a3', {}).get('holds'),
+        'root': nom.get('a3', {}).get('root'),
+        'text': 'spanning tree of E_max and a nonzero A_max entry per link'}
     sc = nom.get('step_condition', {}).get('protocol', {})
-    a['step'] = {'holds': sc.get('holds'), 'alpha': sc.get('alpha'), 'bound': sc.get('bound'),
-                 'text': 'alpha < 1 / d_max (protocol variant)'}
-    a['inside'] = bool(all(v.get('holds') in (True, None) for k, v in a.items()
-                           if isinstance(v, dict) and k != 'inside'))
-    return a
+    step: StepAssumption = {
+        'holds': sc.get('holds'), 'alpha': sc.get('alpha'), 'bound': sc.get('bound'),
+        'text': 'alpha < 1 / d_max (protocol variant)'}
+    inside = all(v['holds'] in (True, None) for v in (a1, a2a, a2b, a2c, a2d, a3, step))
+    return {'A1': a1, 'A2a': a2a, 'A2b': a2b, 'A2c': a2c, 'A2d': a2d, 'A3': a3,
+            'step': step, 'inside': bool(inside)}

@@ -4,25 +4,153 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import NotRequired, TypedDict
 
 import numpy as np
 
 from lb_consensus.core import protocol
 from lb_consensus.analysis.run import Run
 
-__all__ = ['estimates']
+__all__ = ['DelayEstimate', 'EdgeFrequency', 'Estimates', 'Independence', 'LagCorrelation',
+           'Latency', 'LinkDelays', 'LinkEstimate', 'NoiseEstimate', 'NominalNoise',
+           'PairCorrelation', 'estimates']
+
+
+# -- the results ----------------------------------------------------------------------------
+
+class LinkDelays(TypedDict):
+    """The delays agent ``target`` used for its neighbour ``source``."""
+
+    source: int
+    target: int
+    samples: int
+    counts: list[int]             # per delay 0, 1, .. (ticks)
+    p_k: list[float]
+
+
+class DelayEstimate(TypedDict):
+    """The delays the agents used (LinkDelay) against the scenario's p_k.
+
+    Without LinkDelay only ``samples`` (0), the nominal figures and ``p_k`` /
+    ``observed_max`` None.
+    """
+
+    samples: int
+    negative: NotRequired[int]    # negative delays (counted as 0)
+    counts: NotRequired[list[int]]
+    p_k: list[float] | None
+    nominal: list[float]
+    nominal_max: int
+    observed_max: int | None
+    mean: NotRequired[float]
+    nominal_mean: NotRequired[float]
+    per_link: list[LinkDelays]
+
+
+class EdgeFrequency(TypedDict):
+    """How often a link of E_max was open against its probability."""
+
+    source: int
+    target: int
+    nominal: float
+    frequency: float
+    z: float                      # (frequency - nominal) / sd; inf for a fixed link missed
+
+
+class PairCorrelation(TypedDict):
+    links: list[list[int]]        # [[source, target], [source, target]]
+    correlation: float
+
+
+class LagCorrelation(TypedDict):
+    link: list[int]               # [source, target]
+    lag1_autocorrelation: float
+
+
+class Independence(TypedDict):
+    """A2b: the random links independent (pairwise and over time) within 3 / sqrt(N)."""
+
+    pairs: list[PairCorrelation]  # the first 50
+    lag1: list[LagCorrelation]    # the first 50
+    bound_3_over_sqrt_N: float
+    holds: bool
+    random_links: int
+
+
+class LinkEstimate(TypedDict):
+    """The link frequencies from TopologyUpdate (without any: only the first three keys)."""
+
+    ticks_observed: int
+    kind: str
+    edges: list[EdgeFrequency]
+    links_outside_E_max: NotRequired[int]
+    max_abs_z: NotRequired[float]
+    independence: NotRequired[Independence]
+    extra_pair_frequency: NotRequired[float | None]   # ring_random links only
+    extra_pair_nominal: NotRequired[float]
+
+
+class NominalNoise(TypedDict):
+    kind: str
+    sigma_own: float
+    sigma_neighbor: float
+
+
+class NoiseEstimate(TypedDict):
+    """The measurement noise from the control residuals (see :func:`_noise_estimate`).
+
+    Not identifiable: ``identifiable`` False, the nominal noise, a note (and ``samples``
+    when there were too few).
+    """
+
+    identifiable: bool
+    nominal: NominalNoise
+    samples: NotRequired[int]
+    sigma: NotRequired[float]
+    sigma_neighbor: NotRequired[float | None]
+    sigma_own: NotRequired[float | None]
+    residual_mean_over_sd: NotRequired[float]
+    centred_z: NotRequired[float]
+    residual_rms: NotRequired[float]
+    note: str
+
+
+class Latency(TypedDict):
+    """Bag (recorder receive) time minus LoadStamped.header.stamp; only ``samples`` (0)
+    without any."""
+
+    samples: int
+    mean_ms: NotRequired[float]
+    median_ms: NotRequired[float]
+    p95_ms: NotRequired[float]
+    p99_ms: NotRequired[float]
+    max_ms: NotRequired[float]
+    min_ms: NotRequired[float]
+    tick_ms: NotRequired[float]
+    over_half_tick: NotRequired[float]
+    per_agent_median_ms: NotRequired[list[float | None]]
+    note: NotRequired[str]
+    values_ms: NotRequired[np.ndarray]
+
+
+class Estimates(TypedDict):
+    """What the run shows of its environment."""
+
+    delays: DelayEstimate
+    links: LinkEstimate
+    noise: NoiseEstimate
+    latency: Latency
 
 
 # -- estimates ------------------------------------------------------------------------------
 
-def estimates(run: Run) -> dict[str, Any]:
+def estimates(run: Run) -> Estimates:
     """p_k per link and overall, link frequencies, noise level, network latency."""
     return {'delays': _delay_estimate(run), 'links': _link_estimate(run),
             'noise': _noise_estimate(run), 'latency': _latency(run)}
 
 
-def _delay_estimate(run: Run) -> dict[str, Any]:
+def _delay_estimate(run: Run) -> DelayEstimate:
     D = run.delays
     nominal = list(run.scenario.measurement.delay_probabilities)
     dmax = run.scenario.measurement.max_delay
@@ -34,7 +162,7 @@ def _delay_estimate(run: Run) -> dict[str, Any]:
     d = np.maximum(d, 0)
     kmax = int(d.max())
     counts = np.bincount(d, minlength=max(kmax, dmax) + 1)
-    per_link = []
+    per_link: list[LinkDelays] = []
     key = D['neighbor'] * run.n + D['agent']
     for k in np.unique(key).tolist():
         sel = key == k
@@ -49,11 +177,11 @@ def _delay_estimate(run: Run) -> dict[str, Any]:
             'per_link': per_link}
 
 
-def _link_estimate(run: Run) -> dict[str, Any]:
+def _link_estimate(run: Run) -> LinkEstimate:
     scen = run.scenario
     N = int(run.topo_present.sum())
     src, dst, prob = scen.links.edge_arrays(scen.n)
-    out: dict[str, Any] = {'ticks_observed': N, 'kind': scen.links.kind, 'edges': []}
+    out: LinkEstimate = {'ticks_observed': N, 'kind': scen.links.kind, 'edges': []}
     if N == 0:
         return out
     n = scen.n
@@ -77,7 +205,7 @@ def _link_estimate(run: Run) -> dict[str, Any]:
         ek = edge_num[ek]
     open_[row_of[tks[in_emax]], ek] = True
     freq = open_.mean(axis=0)
-    edges = []
+    edges: list[EdgeFrequency] = []
     for e in range(E):
         p = float(prob[e])
         sd = math.sqrt(p * (1 - p) / N) if 0 < p < 1 else 0.0
@@ -88,7 +216,7 @@ def _link_estimate(run: Run) -> dict[str, Any]:
     out['max_abs_z'] = float(max((abs(e['z']) for e in edges), default=0.0))
     # A2b: independence of the random links (pairwise and over time)
     rnd = [e for e in range(E) if 0 < prob[e] < 1]
-    pairs = []
+    pairs: list[PairCorrelation] = []
     for a in range(len(rnd)):
         for b in range(a + 1, len(rnd)):
             x, y = open_[:, rnd[a]].astype(float), open_[:, rnd[b]].astype(float)
@@ -96,7 +224,7 @@ def _link_estimate(run: Run) -> dict[str, Any]:
                 pairs.append({'links': [[int(src[rnd[a]]), int(dst[rnd[a]])],
                                         [int(src[rnd[b]]), int(dst[rnd[b]])]],
                               'correlation': float(np.corrcoef(x, y)[0, 1])})
-    lag = []
+    lag: list[LagCorrelation] = []
     for e in rnd:
         x = open_[:, e].astype(float)
         if N > 2 and x[1:].std() > 0 and x[:-1].std() > 0:
@@ -116,7 +244,7 @@ def _link_estimate(run: Run) -> dict[str, Any]:
     return out
 
 
-def _noise_estimate(run: Run) -> dict[str, Any]:
+def _noise_estimate(run: Run) -> NoiseEstimate:
     """sigma from control residuals: r = published - recomputed from true queues and delays.
 
     The LoadStamped of tick t carries the control of tick t - 1: u = alpha p_i sum_j b_ij
@@ -126,7 +254,7 @@ def _noise_estimate(run: Run) -> dict[str, Any]:
     and the pooled sigma^2 = mean(r^2 / (A + B)) when both are equal (the scenarios' case).
     """
     meas = run.scenario.measurement
-    nominal = {'kind': meas.noise, 'sigma_own': meas.sigma_own,
+    nominal: NominalNoise = {'kind': meas.noise, 'sigma_own': meas.sigma_own,
                'sigma_neighbor': meas.sigma_neighbor}
     D = run.delays
     if not len(D['delay']):
@@ -190,7 +318,7 @@ def _noise_estimate(run: Run) -> dict[str, Any]:
     }
 
 
-def _latency(run: Run) -> dict[str, Any]:
+def _latency(run: Run) -> Latency:
     ok = run.present & (run.stamp_ns > 0) & (run.recv_ns > 0)
     if not ok.any():
         return {'samples': 0}

@@ -3,18 +3,64 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import NotRequired, TypedDict
 
 import numpy as np
 
 from lb_consensus.analysis.run import Run
 
-__all__ = ['metrics']
+__all__ = ['FinalFigures', 'Metrics', 'Sojourn', 'SojournStats', 'metrics']
+
+
+class FinalFigures(TypedDict):
+    """The figures of the last tick."""
+
+    err: float
+    max_dev: float
+    xbar: float
+    queued_work: float
+    jobs_in_queue: int
+
+
+class SojournStats(TypedDict):
+    """Sojourn times (completion tick - arrival tick) of completed jobs; only ``completed``
+    when none completed."""
+
+    completed: int
+    mean: NotRequired[float]
+    median: NotRequired[float]
+    p95: NotRequired[float]
+    max: NotRequired[float]
+
+
+class Sojourn(SojournStats):
+    """All completed jobs, and the initial and new ones apart (when any completed)."""
+
+    initial_jobs: NotRequired[SojournStats]
+    new_jobs: NotRequired[SojournStats]
+    values: NotRequired[np.ndarray]      # per completed job, float64 ticks
+
+
+class Metrics(TypedDict):
+    """Per-tick arrays over ticks 0..T-1 (``x``, ``q``: (T, n)) and the run's figures."""
+
+    ticks: np.ndarray
+    x: np.ndarray                 # loads q / p
+    q: np.ndarray                 # queues, missing ticks carry the last value
+    xbar: np.ndarray              # sum q / sum p
+    err: np.ndarray               # Err(t)
+    max_dev: np.ndarray           # |D(t)|
+    queued_work: np.ndarray
+    jobs_in_queue: np.ndarray
+    transfers_pending: np.ndarray
+    makespan: int | None          # None: the queues did not empty within the bag
+    sojourn: Sojourn | None       # jobs mode only
+    final: FinalFigures
 
 
 # -- metrics --------------------------------------------------------------------------------
 
-def metrics(run: Run) -> dict[str, Any]:
+def metrics(run: Run) -> Metrics:
     """Per-tick metrics (arrays over ticks 0..T-1) and the run's figures (scalars)."""
     q = run.filled('queue_length')
     p = run.filled('productivity')
@@ -27,11 +73,6 @@ def metrics(run: Run) -> dict[str, Any]:
     max_dev = np.abs(x - xbar[:, None]).max(axis=1)
     jobs_queued = np.nan_to_num(run.filled('jobs_queued')).sum(axis=1)
     pending = np.nan_to_num(run.filled('transfers_pending')).sum(axis=1)
-    out: dict[str, Any] = {
-        'ticks': np.arange(run.ticks), 'x': x, 'q': q, 'xbar': xbar, 'err': err,
-        'max_dev': max_dev, 'queued_work': q.sum(axis=1), 'jobs_in_queue': jobs_queued,
-        'transfers_pending': pending,
-    }
     # makespan: the first tick from which every queue is empty, after the last arrival
     last_arrival = int(run.arrivals['tick'].max()) if len(run.arrivals['tick']) else 0
     empty = (q.sum(axis=1) <= 1e-9) & (pending == 0)
@@ -39,15 +80,19 @@ def metrics(run: Run) -> dict[str, Any]:
         empty &= jobs_queued == 0
     bad = np.flatnonzero(~empty)
     first_empty = 0 if not len(bad) else int(bad[-1]) + 1
-    out['makespan'] = max(first_empty, last_arrival) if first_empty < run.ticks else None
-    out['sojourn'] = _sojourn(run) if run.mode == 'jobs' else None
-    out['final'] = {'err': float(err[-1]), 'max_dev': float(max_dev[-1]),
-                    'xbar': float(xbar[-1]), 'queued_work': float(q[-1].sum()),
-                    'jobs_in_queue': int(jobs_queued[-1])}
-    return out
+    return {
+        'ticks': np.arange(run.ticks), 'x': x, 'q': q, 'xbar': xbar, 'err': err,
+        'max_dev': max_dev, 'queued_work': q.sum(axis=1), 'jobs_in_queue': jobs_queued,
+        'transfers_pending': pending,
+        'makespan': max(first_empty, last_arrival) if first_empty < run.ticks else None,
+        'sojourn': _sojourn(run) if run.mode == 'jobs' else None,
+        'final': {'err': float(err[-1]), 'max_dev': float(max_dev[-1]),
+                  'xbar': float(xbar[-1]), 'queued_work': float(q[-1].sum()),
+                  'jobs_in_queue': int(jobs_queued[-1])},
+    }
 
 
-def _sojourn(run: Run) -> dict[str, Any] | None:
+def _sojourn(run: Run) -> Sojourn:
     jobs = run.arrived_jobs
     C = run.completions
     if not len(C['id']) or not len(jobs['id']):
@@ -69,7 +114,7 @@ def _sojourn(run: Run) -> dict[str, Any] | None:
     if not so.size:
         return {'completed': 0}
 
-    def stats(v: np.ndarray) -> dict[str, Any]:
+    def stats(v: np.ndarray) -> SojournStats:
         if not v.size:
             return {'completed': 0}
         return {'completed': int(v.size), 'mean': float(v.mean()),

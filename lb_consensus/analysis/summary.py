@@ -3,21 +3,33 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal, TypedDict
 
 
-from lb_consensus.analysis.compare import compare_theory
-from lb_consensus.analysis.estimates import estimates
-from lb_consensus.analysis.ledger import ledger
-from lb_consensus.analysis.metrics import metrics
+from lb_consensus.analysis.compare import Comparison, compare_theory
+from lb_consensus.analysis.estimates import Estimates, estimates
+from lb_consensus.analysis.ledger import Ledger, ledger
+from lb_consensus.analysis.metrics import Metrics, metrics
 from lb_consensus.analysis.run import Run
 
-__all__ = ['analyse_run', 'summary_rows']
+__all__ = ['AnalysisResult', 'analyse_run', 'summary_rows']
+
+_VARIANTS: tuple[Literal['printed', 'protocol'], ...] = ('printed', 'protocol')
+
+
+class AnalysisResult(TypedDict):
+    """The whole analysis of a run (arrays included; ``report.numbers`` is its JSON)."""
+
+    run: Run
+    metrics: Metrics
+    ledger: Ledger
+    estimates: Estimates
+    compare: Comparison
 
 
 # -- everything ---------------------------------------------------------------------------
 
-def analyse_run(run: Run, eps: tuple[float, ...] = (0.1, 1.0)) -> dict[str, Any]:
+def analyse_run(run: Run, eps: tuple[float, ...] = (0.1, 1.0)) -> AnalysisResult:
     """metrics, ledger, estimates and the comparison of one run (arrays included)."""
     met = metrics(run)
     led = ledger(run)
@@ -26,22 +38,23 @@ def analyse_run(run: Run, eps: tuple[float, ...] = (0.1, 1.0)) -> dict[str, Any]
     return {'run': run, 'metrics': met, 'ledger': led, 'estimates': est, 'compare': cmp}
 
 
-def summary_rows(result: dict[str, Any]) -> list[tuple[str, str, str]]:
+def summary_rows(result: AnalysisResult) -> list[tuple[str, str, str]]:
     """(figure, predicted, measured) rows of the predicted-against-measured table."""
-    run, met, led, est, cmp = (result[k] for k in ('run', 'metrics', 'ledger', 'estimates',
-                                                    'compare'))
+    run, met, led, est, cmp = (result['run'], result['metrics'], result['ledger'],
+                               result['estimates'], result['compare'])
     nom = cmp['models']['nominal']
     estd = cmp['models']['estimated']
     rows: list[tuple[str, str, str]] = []
     for e in cmp['eps']:
-        T = (nom.get('T') or {}).get(str(e), {})
+        times = (nom.get('T') or {}).get(str(e))
         meas = cmp['measured_time_to_eps'][str(e)]
         avg_t = (nom.get('averaged_time_to_eps') or {}).get(str(e))
-        for variant in ('printed', 'protocol'):
-            v = T.get(variant) if T else None
+        for variant in _VARIANTS:
+            v = times.get(variant) if times else None
             rows.append((f'T({e:g}) [{variant}], ticks',
                          _f(v['T_ticks'] if v else None, '.1f'),
-                         _never(meas, T.get('protocol') is not None, run.ticks)))
+                         _never(meas, times is not None and times['protocol'] is not None,
+                                run.ticks)))
         rows.append((f'T({e:g}) of the averaged model (nominal), ticks', _f(avg_t, 'd'),
                      _never(meas, True, run.ticks)))
     dn = nom.get('distance', {})
@@ -55,14 +68,16 @@ def summary_rows(result: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows.append(('last tick ||x_t - xbar(tau_t)||^2 (nominal / estimated)',
                  'O(alpha)', f'{_f(dn.get("final"), ".4g")} / {_f(de.get("final"), ".4g")}'))
     d = est['delays']
-    if d.get('p_k'):
-        rows.append(('delay p_k', _list(d['nominal']), _list(d['p_k'])))
+    p_k = d['p_k']
+    if p_k:
+        rows.append(('delay p_k', _list(d['nominal']), _list(p_k)))
         rows.append(('max delay (ticks)', str(d['nominal_max']), str(d['observed_max'])))
     lk = est['links']
-    for e in lk.get('edges', []):
-        if 0 < e['nominal'] < 1:
-            rows.append((f'P(link {e["source"]}->{e["target"]})', f'{e["nominal"]:.3f}',
-                         f'{e["frequency"]:.3f} (z {e["z"]:+.2f})'))
+    for edge in lk.get('edges', []):
+        if 0 < edge['nominal'] < 1:
+            rows.append((f'P(link {edge["source"]}->{edge["target"]})',
+                         f'{edge["nominal"]:.3f}',
+                         f'{edge["frequency"]:.3f} (z {edge["z"]:+.2f})'))
     nz = est['noise']
     rows.append(('noise sigma', f'{nz["nominal"]["sigma_own"]:g} ({nz["nominal"]["kind"]})',
                  _f(nz.get('sigma'), '.3f') if nz.get('identifiable') else 'not identifiable'))
