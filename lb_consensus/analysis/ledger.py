@@ -10,9 +10,9 @@ import numpy as np
 
 from lb_consensus.analysis.run import _last_rows, ArrivedJobs, Run
 
-__all__ = ['AgentCheck', 'BatchCounts', 'Finding', 'FindingCounts', 'FindingLists', 'HeldAtEnd',
-           'JobLedger', 'Ledger', 'LedgerStatus', 'MissingMessages', 'TransferCounts',
-           'WorkLedger', 'ledger']
+__all__ = ['AgentCheck', 'BatchCounts', 'FINDINGS', 'Finding', 'FindingCounts', 'FindingLists',
+           'HeldAtEnd', 'JobLedger', 'Ledger', 'LedgerStatus', 'MissingMessages',
+           'TransferCounts', 'WorkLedger', 'ledger']
 
 
 # -- the results ----------------------------------------------------------------------------
@@ -38,6 +38,8 @@ class WorkLedger(TypedDict):
 # what the job-by-job replay can find wrong with a job
 Finding = Literal['double_completion', 'wrong_agent', 'lost', 'from_nowhere',
                   'moved_by_non_holder']
+FINDINGS: tuple[Finding, ...] = ('double_completion', 'wrong_agent', 'lost', 'from_nowhere',
+                                 'moved_by_non_holder')
 
 
 class FindingCounts(TypedDict):

@@ -22,13 +22,19 @@ import html
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Mapping, Sequence, TypedDict
 
 import numpy as np
 
 from lb_consensus.analysis import Run, summary_rows
+from lb_consensus.analysis.compare import Comparison
+from lb_consensus.analysis.estimates import Estimates
+from lb_consensus.analysis.ledger import FINDINGS, JobLedger, WorkLedger
+from lb_consensus.analysis.metrics import Metrics
+from lb_consensus.analysis.summary import AnalysisResult
 
-__all__ = ['write_report', 'write_comparison', 'to_json', 'PLOTS']
+__all__ = ['Numbers', 'NumbersMetrics', 'RunSummary', 'TableRow', 'numbers', 'run_summary',
+           'write_report', 'write_comparison', 'to_json', 'PLOTS']
 
 PLOTS = ('trajectories.png', 'averaged.png', 'err.png', 'max_dev.png', 'queues.png',
          'delays.png')
@@ -36,7 +42,7 @@ _ARRAY_KEYS = {'series', 'trajectory', 'values', 'values_ms', 'theory',
                'disagreement_series'}
 
 
-def _plt():
+def _plt() -> Any:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -62,7 +68,52 @@ def to_json(obj: Any) -> Any:
     return obj
 
 
-def run_summary(result: dict[str, Any]) -> dict[str, Any]:
+class RunSummary(TypedDict):
+    """The run's identity and warnings."""
+
+    bag: str
+    scenario: str
+    mode: str
+    agents: int
+    ticks: int
+    tick_period_s: float
+    messages: int
+    missing_agent_ticks: int
+    missing_per_agent: list[int]
+    duplicate_loads: int
+    warnings: list[str]
+
+
+class TableRow(TypedDict):
+    """A row of the predicted-against-measured table."""
+
+    figure: str
+    predicted: str
+    measured: str
+
+
+class NumbersMetrics(TypedDict):
+    final: dict[str, Any]              # AnalysisResult metrics.final as JSON
+    makespan: int | None
+    sojourn: dict[str, Any] | None     # metrics.sojourn as JSON (without its values)
+
+
+class Numbers(TypedDict):
+    """Every number of the analysis (numbers.json, ``lb-analyze --json``).
+
+    ``ledger``, ``estimates`` and ``compare`` are the JSON of the AnalysisResult's parts
+    (:func:`to_json`: arrays and the theory report dropped, non-finite floats None).
+    """
+
+    run: RunSummary
+    table: list[TableRow]
+    metrics: NumbersMetrics
+    ledger: dict[str, Any]
+    estimates: dict[str, Any]
+    compare: dict[str, Any]
+
+
+def run_summary(result: AnalysisResult) -> RunSummary:
     """The run's identity and warnings (JSON)."""
     run = result['run']
     return {'bag': str(run.path), 'scenario': run.scenario.name, 'mode': run.mode,
@@ -72,10 +123,10 @@ def run_summary(result: dict[str, Any]) -> dict[str, Any]:
             'duplicate_loads': run.duplicate_loads, 'warnings': list(run.warnings)}
 
 
-def numbers(result: dict[str, Any]) -> dict[str, Any]:
+def numbers(result: AnalysisResult) -> Numbers:
     """Every number of the analysis (no arrays), for numbers.json and --json."""
     met = result['metrics']
-    return to_json({
+    out: Numbers = to_json({
         'run': run_summary(result),
         'table': [{'figure': a, 'predicted': b, 'measured': c}
                   for a, b, c in summary_rows(result)],
@@ -84,43 +135,60 @@ def numbers(result: dict[str, Any]) -> dict[str, Any]:
         'ledger': result['ledger'], 'estimates': result['estimates'],
         'compare': result['compare'],
     })
+    return out
 
 
 # -- plots --------------------------------------------------------------------------------
 
-def _t_marks(result: dict[str, Any]) -> list[tuple[float, str, str, str]]:
+# a matplotlib line style: a name or (offset, (on, off))
+LineStyle = str | tuple[int, tuple[int, int]]
+# the T(eps) marked on the trajectories, and their colour
+_MARKS: tuple[tuple[Literal['protocol', 'printed'], str], ...] = (
+    ('protocol', 'k'), ('printed', 'tab:red'))
+
+
+def _t_marks(result: AnalysisResult) -> list[tuple[float, str, LineStyle, str]]:
     cmp = result['compare']
     marks = []
-    styles = ['--', ':', '-.', (0, (5, 1))]
+    styles: list[LineStyle] = ['--', ':', '-.', (0, (5, 1))]
     for k, e in enumerate(cmp['eps']):
-        row = (cmp['models']['nominal'].get('T') or {}).get(str(e)) or {}
-        for variant, color in (('protocol', 'k'), ('printed', 'tab:red')):
-            v = row.get(variant)
-            if v and v.get('T_ticks') is not None:
-                marks.append((float(v['T_ticks']), color, styles[k % len(styles)],
-                              f'T({e:g}) {variant} = {v["T_ticks"]:.0f}'))
+        row = (cmp['models']['nominal'].get('T') or {}).get(str(e))
+        for variant, color in _MARKS:
+            v = row.get(variant) if row else None
+            ticks = v['T_ticks'] if v else None
+            if ticks is not None:
+                marks.append((float(ticks), color, styles[k % len(styles)],
+                              f'T({e:g}) {variant} = {ticks:.0f}'))
     return marks
 
 
-def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
+def _plot_all(result: AnalysisResult, out: Path) -> list[str]:
+    """The PLOTS under ``out``, in that order; returns their names."""
     plt = _plt()
-    run, met, cmp, est = (result[k] for k in ('run', 'metrics', 'compare', 'estimates'))
-    t = met['ticks']
-    x = met['x']
-    n = run.n
-    many = n > 12
-    lw = 0.4 if many else 1.2
     written = []
-
-    def save(fig, name: str) -> None:
+    for name, draw in zip(PLOTS, (_plot_trajectories, _plot_averaged, _plot_err,
+                                  _plot_max_dev, _plot_queues, _plot_delays)):
+        fig = draw(plt, result)
         fig.tight_layout()
         fig.savefig(out / name, dpi=110)
         plt.close(fig)
         written.append(name)
+    return written
 
-    # trajectories with T(eps)
+
+def _many(run: Run) -> tuple[bool, float]:
+    """More agents than a legend can name, and the line width for one line per agent."""
+    many = run.n > 12
+    return many, 0.4 if many else 1.2
+
+
+def _plot_trajectories(plt: Any, result: AnalysisResult) -> Any:
+    """The loads x_t^i with T(eps) (printed and protocol variants) marked."""
+    run, met = result['run'], result['metrics']
+    t, x = met['ticks'], met['x']
+    many, lw = _many(run)
     fig, ax = plt.subplots(figsize=(9, 4.6))
-    for i in range(n):
+    for i in range(run.n):
         ax.plot(t, x[:, i], lw=lw, label=None if many else f'agent {i}')
     ax.plot(t, met['xbar'], 'k', lw=0.8, alpha=0.6, label='x̄_t = Σq / Σp')
     for tick, color, ls, label in _t_marks(result):
@@ -128,9 +196,14 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
     ax.set(xlabel='tick t', ylabel='load x = q / p (ticks)',
            title=f'{run.scenario.name} ({run.mode} mode): measured loads, T(ε) marked')
     ax.legend(fontsize=7, ncol=2)
-    save(fig, 'trajectories.png')
+    return fig
 
-    # measured against averaged
+
+def _plot_averaged(plt: Any, result: AnalysisResult) -> Any:
+    """Measured against the averaged models, and ||x_t - xbar(tau_t)||^2."""
+    run, met, cmp = result['run'], result['metrics'], result['compare']
+    t, x, n = met['ticks'], met['x'], run.n
+    many, _ = _many(run)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.6))
     nom = cmp['models']['nominal'].get('trajectory')
     estd = cmp['models']['estimated'].get('trajectory')
@@ -146,8 +219,10 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
     a1.plot([], [], 'k:', label='averaged (estimated)')
     a1.set(xlabel='tick t', ylabel='load', title='measured vs averaged model')
     a1.legend(fontsize=7)
-    for name, style in (('nominal', '-'), ('estimated', '--')):
-        d = cmp['models'][name].get('distance')
+    models = cmp['models']
+    for name, model, style in (('nominal', models['nominal'], '-'),
+                               ('estimated', models['estimated'], '--')):
+        d = model.get('distance')
         if d is not None:
             a2.semilogy(t, np.maximum(d['series'], 1e-3), style,
                         label=f'{name}: max {d["max"]:.3g} at t={d["tick_of_max"]}')
@@ -156,9 +231,14 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
                               f'{d["disagreement_max"]:.3g}')
     a2.set(xlabel='tick t', ylabel='||x_t - x̄(τ_t)||²', title='distance to the averaged model')
     a2.legend(fontsize=7)
-    save(fig, 'averaged.png')
+    return fig
 
-    # Err(t)
+
+def _plot_err(plt: Any, result: AnalysisResult) -> Any:
+    """Err(t) on a log scale, with the averaged model's and sqrt(eps)."""
+    run, met, cmp = result['run'], result['metrics'], result['compare']
+    t = met['ticks']
+    nom = cmp['models']['nominal'].get('trajectory')
     fig, ax = plt.subplots(figsize=(8, 4.2))
     ax.semilogy(t, np.maximum(met['err'], 1e-12), label='Err(t) measured')
     if nom is not None:
@@ -170,18 +250,26 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
         ax.axhline(math.sqrt(e), color='tab:green', lw=0.7, ls=':', label=f'√ε, ε = {e:g}')
     ax.set(xlabel='tick t', ylabel='Err(t) = sqrt(mean (x_i - x̄)²)', title='Err(t), log scale')
     ax.legend(fontsize=7)
-    save(fig, 'err.png')
+    return fig
 
-    # |D(t)|
+
+def _plot_max_dev(plt: Any, result: AnalysisResult) -> Any:
+    """|D(t)|."""
+    met = result['metrics']
     fig, ax = plt.subplots(figsize=(8, 4.2))
-    ax.plot(t, met['max_dev'])
+    ax.plot(met['ticks'], met['max_dev'])
     ax.set_yscale('symlog', linthresh=1.0)
     ax.set(xlabel='tick t', ylabel='|D(t)| = max_i |x_i - x̄|', title='|D(t)|')
-    save(fig, 'max_dev.png')
+    return fig
 
-    # queues
+
+def _plot_queues(plt: Any, result: AnalysisResult) -> Any:
+    """The queues q_t^i, and the jobs in queue (jobs mode) or the queued work."""
+    run, met = result['run'], result['metrics']
+    t = met['ticks']
+    many, lw = _many(run)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.2))
-    for i in range(n):
+    for i in range(run.n):
         a1.plot(t, met['q'][:, i], lw=lw, label=None if many else f'agent {i}')
     a1.set(xlabel='tick t', ylabel='queue q (work units)', title='queues')
     if not many:
@@ -200,14 +288,18 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
         a2.axvline(met['makespan'], color='k', ls='--', label=f'makespan {met["makespan"]}')
     a2.set(xlabel='tick t', title='jobs / work in queue')
     a2.legend(fontsize=7)
-    save(fig, 'queues.png')
+    return fig
 
-    # delays
+
+def _plot_delays(plt: Any, result: AnalysisResult) -> Any:
+    """The observed delay histogram against the nominal p_k, and the network latency."""
+    est = result['estimates']
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.2))
     d = est['delays']
-    if d.get('counts'):
-        k = np.arange(len(d['p_k']))
-        a1.bar(k - 0.2, d['p_k'], 0.4, label=f'observed ({d["samples"]} samples)')
+    p_k = d['p_k']
+    if d.get('counts') and p_k is not None:
+        k = np.arange(len(p_k))
+        a1.bar(k - 0.2, p_k, 0.4, label=f'observed ({d["samples"]} samples)')
         nominal = np.asarray(d['nominal'])
         a1.bar(np.arange(len(nominal)) + 0.2, nominal, 0.4, label='nominal p_k')
         for e in d['per_link'][:12]:
@@ -219,20 +311,18 @@ def _plot_all(result: dict[str, Any], out: Path) -> list[str]:
     a1.set(xlabel='delay (ticks)', ylabel='probability', title='delays used (dots: per link)')
     lat = est['latency']
     if lat.get('samples'):
-        v = lat['values_ms']
-        a2.hist(v, bins=60, log=True)
+        a2.hist(lat['values_ms'], bins=60, log=True)
         a2.axvline(lat['median_ms'], color='k', ls='--', label=f'median {lat["median_ms"]:.2f}')
         a2.axvline(lat['p95_ms'], color='tab:red', ls=':', label=f'p95 {lat["p95_ms"]:.2f}')
         a2.legend(fontsize=7)
     a2.set(xlabel='ms', ylabel='LoadStamped', title='network latency (receive - header.stamp)')
-    save(fig, 'delays.png')
-    return written
+    return fig
 
 
 # -- text -----------------------------------------------------------------------------------
 
-def _md_table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> str:
-    def esc(s) -> str:
+def _md_table(rows: Sequence[Sequence[object]], head: tuple[str, ...]) -> str:
+    def esc(s: object) -> str:
         return str(s).replace('|', '\\|')
 
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
@@ -240,54 +330,71 @@ def _md_table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> str:
     return '\n'.join(lines)
 
 
-def _sections(result: dict[str, Any]) -> list[tuple[str, str]]:
+def _sections(result: AnalysisResult) -> list[tuple[str, str]]:
     """(title, markdown body) of the report's text sections."""
-    run, met, led, est, cmp = (result[k] for k in ('run', 'metrics', 'ledger', 'estimates',
-                                                    'compare'))
-    secs = []
+    run, led = result['run'], result['ledger']
+    secs = [('Run', _run_section(run)),
+            ('Predicted against measured',
+             _md_table(summary_rows(result), ('figure', 'predicted', 'measured')))]
+    if led['kind'] == 'jobs':
+        secs.append(('Job ledger', _job_ledger_section(led, result['metrics'])))
+    else:
+        secs.append(('Work ledger (fluid mode)', _work_ledger_section(led)))
+    secs.append(('Estimates from the bag', _estimates_section(result['estimates'])))
+    secs.append(('Assumptions and the averaged model', _assumptions_section(result['compare'])))
+    return secs
+
+
+def _run_section(run: Run) -> str:
     info = [f'- bag: `{run.path}` ({run.message_count} messages)',
             f'- scenario: {run.scenario.name}, mode {run.mode}, {run.n} agents, {run.ticks} '
             f'ticks of {run.tick_period:g} s',
             f'- missing agent-ticks: {run.missing_ticks}; duplicate LoadStamped: '
             f'{run.duplicate_loads}']
     info += [f'- **warning**: {w}' for w in run.warnings]
-    secs.append(('Run', '\n'.join(info)))
-    secs.append(('Predicted against measured',
-                 _md_table(summary_rows(result), ('figure', 'predicted', 'measured'))))
-    if led['kind'] == 'jobs':
-        s = led['status']
-        body = [f'- **{"balanced" if led["balanced"] else "NOT balanced"}**: {s["arrived"]} '
-                f'jobs arrived ({s["initial"]} initial, {s["new"]} new): {s["completed"]} '
-                f'completed, {s["queued"]} queued, {s["in_flight"]} in flight, '
-                f'{led["counts"]["lost"]} lost',
-                f'- transfers: {led["transfers"]}', f'- arrival batches: '
-                f'{led["arrival_batches"]}']
-        body += [f'- problem: {p}' for p in led['problems'][:20]]
-        for kind, items in led['listed'].items():
-            if items:
-                body.append(f'- {kind.replace("_", " ")} ({led["counts"][kind]}):')
-                body += [f'    - {x}' for x in items[:20]]
-        rows = [(a['agent'], a['tick'], a['reported_queued'], a['reconstructed_queued'],
-                 a['reported_pending'], f'{a["pending_low"]}..{a["pending_high"]}',
-                 'ok' if a['ok'] else 'MISMATCH') for a in led['per_agent']]
-        body.append('\nPer agent at its last LoadStamped:\n\n' + _md_table(
-            rows, ('agent', 'tick', 'jobs_queued', 'from the bag', 'transfers_pending',
-                   'from the bag', '')))
-        so = met.get('sojourn') or {}
-        if so.get('completed'):
-            body.append(f'\nSojourn (arrival tick to completion tick) of {so["completed"]} '
-                        f'completed jobs: mean {so["mean"]:.1f}, median {so["median"]:.1f}, '
-                        f'p95 {so["p95"]:.1f}, max {so["max"]:.0f} ticks')
-        secs.append(('Job ledger', '\n'.join(body)))
-    else:
-        secs.append(('Work ledger (fluid mode)', '\n'.join([
-            f'- {led["note"]}',
-            f'- initial {led["initial_work"]:.2f} + arrived {led["arrived_work"]:.2f}; '
-            f'completed {led["completed_work"]:.2f}; queued at the end '
-            f'{led["queued_work"]:.2f}',
-            f'- work created by the protocol: {led["created_work"]:.3f} (sum of the '
-            f'controls {led["sum_of_controls"]:.3f}, clipping at 0: '
-            f'{led["clipped_work"]:.3f})'])))
+    return '\n'.join(info)
+
+
+def _job_ledger_section(led: JobLedger, met: Metrics) -> str:
+    s = led['status']
+    body = [f'- **{"balanced" if led["balanced"] else "NOT balanced"}**: {s["arrived"]} '
+            f'jobs arrived ({s["initial"]} initial, {s["new"]} new): {s["completed"]} '
+            f'completed, {s["queued"]} queued, {s["in_flight"]} in flight, '
+            f'{led["counts"]["lost"]} lost',
+            f'- transfers: {led["transfers"]}', f'- arrival batches: '
+            f'{led["arrival_batches"]}']
+    body += [f'- problem: {p}' for p in led['problems'][:20]]
+    for kind in FINDINGS:
+        items = led['listed'][kind]
+        if items:
+            body.append(f'- {kind.replace("_", " ")} ({led["counts"][kind]}):')
+            body += [f'    - {x}' for x in items[:20]]
+    rows = [(a['agent'], a['tick'], a['reported_queued'], a['reconstructed_queued'],
+             a['reported_pending'], f'{a["pending_low"]}..{a["pending_high"]}',
+             'ok' if a['ok'] else 'MISMATCH') for a in led['per_agent']]
+    body.append('\nPer agent at its last LoadStamped:\n\n' + _md_table(
+        rows, ('agent', 'tick', 'jobs_queued', 'from the bag', 'transfers_pending',
+               'from the bag', '')))
+    so = met.get('sojourn')
+    if so and so.get('completed'):
+        body.append(f'\nSojourn (arrival tick to completion tick) of {so["completed"]} '
+                    f'completed jobs: mean {so["mean"]:.1f}, median {so["median"]:.1f}, '
+                    f'p95 {so["p95"]:.1f}, max {so["max"]:.0f} ticks')
+    return '\n'.join(body)
+
+
+def _work_ledger_section(led: WorkLedger) -> str:
+    return '\n'.join([
+        f'- {led["note"]}',
+        f'- initial {led["initial_work"]:.2f} + arrived {led["arrived_work"]:.2f}; '
+        f'completed {led["completed_work"]:.2f}; queued at the end '
+        f'{led["queued_work"]:.2f}',
+        f'- work created by the protocol: {led["created_work"]:.3f} (sum of the '
+        f'controls {led["sum_of_controls"]:.3f}, clipping at 0: '
+        f'{led["clipped_work"]:.3f})'])
+
+
+def _estimates_section(est: Estimates) -> str:
     nz = est['noise']
     lk = est['links']
     body = ['- noise: ' + (f'sigma = {nz["sigma"]:.4f} pooled (neighbour '
@@ -304,8 +411,9 @@ def _sections(result: dict[str, Any]) -> list[tuple[str, str]]:
                     f', lag-1 {[round(v["lag1_autocorrelation"], 3) for v in ind["lag1"][:6]]}'
                     f' (bound {ind["bound_3_over_sqrt_N"]:.3f})')
     d = est['delays']
-    if d.get('p_k'):
-        body.append(f'- delays: p_k = {[round(v, 4) for v in d["p_k"]]} from {d["samples"]} '
+    p_k = d['p_k']
+    if p_k:
+        body.append(f'- delays: p_k = {[round(v, 4) for v in p_k]} from {d["samples"]} '
                     f'samples (nominal {d["nominal"]}), mean {d["mean"]:.3f} (nominal '
                     f'{d["nominal_mean"]:.3f}), max {d["observed_max"]}')
     lat = est['latency']
@@ -314,17 +422,19 @@ def _sections(result: dict[str, Any]) -> list[tuple[str, str]]:
                     f'{lat["p95_ms"]:.3f} ms, p99 {lat["p99_ms"]:.3f} ms, max '
                     f'{lat["max_ms"]:.3f} ms (tick {lat["tick_ms"]:.0f} ms; '
                     f'{100 * lat["over_half_tick"]:.2f} % over half a tick)')
-    secs.append(('Estimates from the bag', '\n'.join(body)))
-    rows = []
-    for k, v in cmp['assumptions'].items():
-        if isinstance(v, dict):
-            rows.append((k, {True: 'holds', False: 'VIOLATED', None: 'not checked'}[v.get(
-                'holds')], v.get('text', '')))
+    return '\n'.join(body)
+
+
+def _assumptions_section(cmp: Comparison) -> str:
+    verdict = {True: 'holds', False: 'VIOLATED', None: 'not checked'}
+    assumptions: Mapping[str, object] = cmp['assumptions']
+    rows = [(k, verdict[v.get('holds')], v.get('text', ''))
+            for k, v in assumptions.items() if isinstance(v, dict)]
     body = [_md_table(rows, ('assumption', '', 'how')),
             '\nInside the paper\'s assumptions: '
             f'**{"yes" if cmp["assumptions"]["inside"] else "no"}**']
-    for name in ('nominal', 'estimated'):
-        m = cmp['models'][name]
+    for name, m in (('nominal', cmp['models']['nominal']),
+                    ('estimated', cmp['models']['estimated'])):
         dist = m.get('distance')
         if dist:
             body.append(f'- {name} model: max_t ||x_t - x̄(τ_t)||² = {dist["max"]:.4g} at t = '
@@ -334,15 +444,14 @@ def _sections(result: dict[str, Any]) -> list[tuple[str, str]]:
                         f'{dist["disagreement_max"]:.4g}, final {dist["disagreement_final"]:.4g};'
                         f' final level offset {dist["level_offset_final"]:+.3f}; |Re λ2| '
                         f'{m.get("abs_re_lambda2")}')
-    secs.append(('Assumptions and the averaged model', '\n'.join(body)))
-    return secs
+    return '\n'.join(body)
 
 
 def _g(v: Any) -> str:
     return '-' if v is None else f'{v:.4f}'
 
 
-def write_report(result: dict[str, Any], out: str | Path) -> Path:
+def write_report(result: AnalysisResult, out: str | Path) -> Path:
     """Plots, report.md, report.html and numbers.json under ``out``; returns report.html."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -385,7 +494,9 @@ def _md_to_html(body: str) -> str:
         s = re.sub(r'\*\*(.+?)\*\*', r'<b>\1</b>', s)
         return re.sub(r'`(.+?)`', r'<code>\1</code>', s)
 
-    out, table, items = [], [], []
+    out: list[str] = []
+    table: list[str] = []
+    items: list[str] = []
 
     def flush() -> None:
         if table:
@@ -423,7 +534,7 @@ def _md_to_html(body: str) -> str:
 
 # -- two runs -------------------------------------------------------------------------------
 
-def write_comparison(a: dict[str, Any], b: dict[str, Any], out: str | Path) -> Path:
+def write_comparison(a: AnalysisResult, b: AnalysisResult, out: str | Path) -> Path:
     """Two runs side by side: overlaid plots (compare.png) and a table (compare.md/.html)."""
     plt = _plt()
     out = Path(out)
@@ -436,8 +547,9 @@ def write_comparison(a: dict[str, Any], b: dict[str, Any], out: str | Path) -> P
         t = m['ticks']
         axes[0, 0].semilogy(t, np.maximum(m['err'], 1e-12), style, label=name)
         axes[0, 1].plot(t, m['max_dev'], style, label=name)
-        key = 'jobs_in_queue' if r['run'].mode == 'jobs' else 'queued_work'
-        axes[1, 0].plot(t, m[key], style, label=f'{name}: {key.replace("_", " ")}')
+        jobs = r['run'].mode == 'jobs'
+        axes[1, 0].plot(t, m['jobs_in_queue'] if jobs else m['queued_work'], style,
+                        label=f'{name}: {"jobs in queue" if jobs else "queued work"}')
         for i in range(min(r['run'].n, 10)):
             axes[1, 1].plot(t, m['x'][:, i], style, color=f'C{i}', lw=0.9)
     axes[0, 0].set(title='Err(t)', xlabel='tick t')
