@@ -283,7 +283,7 @@ class BagWriter:
         if topic in self._control_topics and SCENARIO_KEYS['yaml'] not in self.custom_data:
             # Rare (once per run): decode it so metadata.yaml carries the scenario as well.
             try:
-                msg = self.store.deserialize_cdr(bytes(data), RUN_CONTROL_TYPE)
+                msg: Any = self.store.deserialize_cdr(bytes(data), RUN_CONTROL_TYPE)
             except Exception:  # noqa: BLE001 - a bad message stays in the bag, undecoded
                 return
             self.set_scenario(msg.scenario_yaml, name=msg.scenario_name, mode=msg.mode)
@@ -298,7 +298,9 @@ class BagWriter:
         """Put everything written so far into the file and refresh metadata.yaml to match it."""
         if not self._open:
             return
-        storage = self._writer.storage
+        # rosbags' MCAP storage (chunk, close_chunk and bio are not in its StorageWriter
+        # protocol); it exists once the writer is open
+        storage: Any = self._writer.storage
         # rosbags keeps the current chunk in memory until it reaches 1 MiB: close it now.
         if storage.chunk.bio.tell():
             storage.close_chunk()
@@ -330,7 +332,7 @@ class BagMessage(NamedTuple):
 
 class TopicInfo(NamedTuple):
     msgtype: str
-    count: int
+    count: int  # type: ignore[assignment]  # shadows tuple.count; the name is public
     msgdef: str
 
 
@@ -620,6 +622,31 @@ def reindex(path: str | Path) -> ReindexReport:
 
     data = memoryview(mcap.read_bytes())
     buf = _Buf(data)
+    header = _read_header(mcap, buf)
+    scan = _scan_records(buf)
+    dropped = len(data) - scan.good_end
+    topics = _scanned_topics(scan)
+    with_msgs = [c for c in scan.chunks if c.index]
+    start_time = min((c.start for c in with_msgs), default=0)
+    end_time = max((c.end for c in with_msgs), default=0)
+
+    old_meta = _load_metadata(path) or {}
+    custom = dict(old_meta.get('custom_data') or {})
+    if SCENARIO_KEYS['yaml'] not in custom:
+        custom.update(_scenario_from_chunks(scan.chunks, topics))
+    info = _metadata_info(mcap.name, list(topics.values()), start_time, end_time, custom)
+
+    tmp = mcap.with_name(mcap.name + '.reindex')
+    _write_mcap(tmp, header, scan.chunks, scan.schemas, scan.channels, _yaml(info).strip())
+    tmp.replace(mcap)
+    _write_atomically(path / 'metadata.yaml', _metadata_text(info))
+    counts = {t.name: t.count for t in topics.values()}
+    return ReindexReport(path, True, len(scan.chunks), sum(counts.values()), counts, dropped,
+                         scan.reason)
+
+
+def _read_header(mcap: Path, buf: _Buf) -> bytes:
+    """The magic and the header record (``buf`` left after them); BagError if not ros2 MCAP."""
     buf.take(8)
     try:
         if buf.take(1)[0] != 0x01:
@@ -629,71 +656,73 @@ def reindex(path: str | Path) -> ReindexReport:
             raise BagError(f'{mcap}: MCAP profile is not ros2')
     except _Truncated as err:
         raise BagError(f'{mcap}: not a readable MCAP file ({err})') from None
-    header = bytes(data[:buf.pos])  # magic and header record
+    return bytes(buf.data[:buf.pos])
 
-    schemas: dict[int, tuple[str, bytes]] = {}
-    channels: dict[int, tuple[int, str, bytes]] = {}
-    chunks: list[_Chunk] = []
-    reason = ''
-    good_end = buf.pos
+
+@dataclass
+class _Scan:
+    """The records of an MCAP data section up to its end or its first unreadable record."""
+
+    # schema id -> (type name, record body)
+    schemas: dict[int, tuple[str, bytes]] = field(default_factory=dict)
+    # channel id -> (schema id, topic, record body)
+    channels: dict[int, tuple[int, str, bytes]] = field(default_factory=dict)
+    chunks: list[_Chunk] = field(default_factory=list)
+    reason: str = ''           # why the scan stopped ('' when it reached the data end)
+    good_end: int = 0          # the end of the last good record
+
+
+def _scan_records(buf: _Buf) -> _Scan:
+    """Chunks, schemas and channels from ``buf`` on (after the header)."""
+    scan = _Scan(good_end=buf.pos)
+    data = buf.data
     while buf.left():
         start = buf.pos
         try:
             op = buf.take(1)[0]
             body = buf.take(buf.u64())
             if op == 0x06:
-                chunks.append(_scan_chunk(data[start:buf.pos], schemas, channels))
+                scan.chunks.append(_scan_chunk(data[start:buf.pos], scan.schemas,
+                                               scan.channels))
             elif op == 0x03:
                 sid = _Buf(body).u16()
-                schemas[sid] = (_Buf(body[2:]).string(), bytes(body))
+                scan.schemas[sid] = (_Buf(body[2:]).string(), bytes(body))
             elif op == 0x04:
                 b = _Buf(body)
                 cid, sid, topic = b.u16(), b.u16(), b.string()
-                channels[cid] = (sid, topic, bytes(body))
+                scan.channels[cid] = (sid, topic, bytes(body))
             elif op in (0x0F, 0x02, 0x08, 0x0B, 0x0D, 0x0E):
-                reason = 'end of data section'
-                good_end = start
+                scan.reason = 'end of data section'
+                scan.good_end = start
                 break
             # 0x07 message indexes are rebuilt; metadata, attachments, others are skipped.
         except (_Truncated, struct.error, UnicodeDecodeError, ValueError) as err:
-            reason = f'record at byte {start}: {err}'
+            scan.reason = f'record at byte {start}: {err}'
             break
         except Exception as err:  # noqa: BLE001 - a decompressor's own error types
-            reason = f'record at byte {start}: {type(err).__name__}: {err}'
+            scan.reason = f'record at byte {start}: {type(err).__name__}: {err}'
             break
-        good_end = buf.pos
-    dropped = len(data) - good_end
+        scan.good_end = buf.pos
+    return scan
 
-    # Topics in channel order, with the types and definitions the bag itself carries.
-    old_meta = _load_metadata(path) or {}
+
+def _scanned_topics(scan: _Scan) -> dict[int, _Topic]:
+    """Topics in channel order, with the types and definitions the bag itself carries, and
+    the messages each has in the kept chunks."""
     topics: dict[int, _Topic] = {}
-    for cid, (sid, topic, rec) in sorted(channels.items()):
-        name, schema_rec = schemas.get(sid, ('', b''))
+    for cid, (sid, topic, rec) in sorted(scan.channels.items()):
+        name, schema_rec = scan.schemas.get(sid, ('', b''))
         sb = _Buf(schema_rec)
         msgdef = ''
         if schema_rec:
             sb.u16(), sb.string(), sb.string()
             msgdef = bytes(sb.take(sb.u32())).decode()
         topics[cid] = _Topic(topic, name, _digest(name, msgdef), _channel_qos(rec))
-    for chunk in chunks:
+    for chunk in scan.chunks:
         for cid, entries in chunk.index.items():
             if cid in topics:
                 topics[cid].count += len(entries)
-    with_msgs = [c for c in chunks if c.index]
-    start_time = min((c.start for c in with_msgs), default=0)
-    end_time = max((c.end for c in with_msgs), default=0)
-
-    custom = dict(old_meta.get('custom_data') or {})
-    if SCENARIO_KEYS['yaml'] not in custom:
-        custom.update(_scenario_from_chunks(chunks, topics))
-    info = _metadata_info(mcap.name, list(topics.values()), start_time, end_time, custom)
-
-    tmp = mcap.with_name(mcap.name + '.reindex')
-    _write_mcap(tmp, header, chunks, schemas, channels, _yaml(info).strip())
-    tmp.replace(mcap)
-    _write_atomically(path / 'metadata.yaml', _metadata_text(info))
-    counts = {t.name: t.count for t in topics.values()}
-    return ReindexReport(path, True, len(chunks), sum(counts.values()), counts, dropped, reason)
+    return topics
 
 
 def _scenario_from_chunks(chunks: list[_Chunk], topics: dict[int, _Topic]) -> dict[str, str]:
