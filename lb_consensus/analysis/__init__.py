@@ -25,12 +25,29 @@ Conventions as in ``lb_consensus.core.scenario``: agents 0..n-1, link (source j,
 i hears j; ticks 0..T-1 are the ticks of the LoadStamped in the bag.
 """
 
-from lb_consensus.analysis.compare import compare_theory, estimated_scenario
-from lb_consensus.analysis.estimates import estimates
-from lb_consensus.analysis.ledger import ledger
-from lb_consensus.analysis.metrics import metrics
-from lb_consensus.analysis.run import AnalysisError, load_run, Run
-from lb_consensus.analysis.summary import analyse_run, summary_rows
+from lb_consensus.analysis.compare import (
+    A3Assumption, Assumption, Assumptions, Comparison, compare_theory, DelayAssumption, Distance,
+    estimated_scenario, LinkAssumption, ModelComparison, Models, NoiseAssumption,
+    StepAssumption, TimesToEps, TimeToEps)
+from lb_consensus.analysis.estimates import (
+    DelayEstimate, EdgeFrequency, Estimates, estimates, Independence, LagCorrelation, Latency,
+    LinkDelays, LinkEstimate, NoiseEstimate, NominalNoise, PairCorrelation)
+from lb_consensus.analysis.ledger import (
+    AgentCheck, BatchCounts, Finding, FindingCounts, FindingLists, FINDINGS, HeldAtEnd,
+    JobLedger, Ledger, ledger, LedgerStatus, MissingMessages, TransferCounts, WorkLedger)
+from lb_consensus.analysis.metrics import FinalFigures, Metrics, metrics, Sojourn, SojournStats
+from lb_consensus.analysis.run import AnalysisError, ArrivedJobs, load_run, Run
+from lb_consensus.analysis.summary import analyse_run, AnalysisResult, summary_rows
 
 __all__ = ['AnalysisError', 'Run', 'analyse_run', 'compare_theory', 'estimated_scenario',
-           'estimates', 'ledger', 'load_run', 'metrics', 'summary_rows']
+           'estimates', 'ledger', 'load_run', 'metrics', 'summary_rows',
+           # the results, typed (keys as in ``lb-analyze --json``; report.Numbers is its JSON)
+           'AnalysisResult', 'ArrivedJobs', 'Metrics', 'FinalFigures', 'Sojourn',
+           'SojournStats', 'Ledger', 'JobLedger', 'WorkLedger', 'AgentCheck', 'BatchCounts',
+           'Finding', 'FINDINGS', 'FindingCounts', 'FindingLists', 'HeldAtEnd', 'LedgerStatus',
+           'MissingMessages', 'TransferCounts', 'Estimates', 'DelayEstimate', 'EdgeFrequency',
+           'Independence', 'LagCorrelation', 'Latency', 'LinkDelays', 'LinkEstimate',
+           'NoiseEstimate', 'NominalNoise', 'PairCorrelation', 'Comparison', 'Models',
+           'ModelComparison', 'Distance', 'TimeToEps', 'TimesToEps', 'Assumptions',
+           'Assumption', 'A3Assumption', 'DelayAssumption', 'LinkAssumption',
+           'NoiseAssumption', 'StepAssumption']
