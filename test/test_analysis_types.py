@@ -276,3 +276,17 @@ def test_cli_json_has_the_numbers_keys(tmp_path, capsys, results):
     data = json.loads(capsys.readouterr().out)
     assert set(data) == set(get_type_hints(report.Numbers)) | {'report'}
     assert _json_shape(data['run']) == _json_shape(report.numbers(results['ring'])['run'])
+
+
+def test_a_bag_without_run_control_guesses_the_clock(tmp_path):
+    # found by the type checker: the guess indexed the flat (T * n) stamps as (T, n)
+    b = Synth(tmp_path / 'noctl', FLUID, mode='paper')
+    b.w.set_scenario(FLUID, name='tiny', mode='paper')
+    for t in range(3):
+        for i in range(3):
+            b.load(i, t, 10.0 + t, 1.0)
+    b.close()
+    run = analysis.load_run(tmp_path / 'noctl')
+    assert run.control_count == 0 and any('no RunControl' in w for w in run.warnings)
+    assert run.tick_period == pytest.approx(TICK_NS / 1e9)
+    assert run.start_ns == START_NS
