@@ -212,3 +212,13 @@ def test_the_tests_mirror_the_tree():
                 assert not any(_ros(n) for n in names), f'{path.name} imports {names}'
     names = [p.name for p in (REPO / 'test').rglob('test_*.py')]
     assert len(names) == len(set(names)), 'test file names must be unique (rootdir imports)'
+
+
+def test_the_results_page_is_what_the_types_say():
+    """docs/results.md is generated from the result TypedDicts (scripts/result_schema.py)."""
+    proc = subprocess.run([sys.executable, 'scripts/result_schema.py', '--check'], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    page = (REPO / 'docs' / 'results.md').read_text()
+    for name in ('TheoryReport', 'SimSummary', 'AnalysisResult', 'JobLedger', 'Sojourn'):
+        assert f'## {name}\n' in page, name

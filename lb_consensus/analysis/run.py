@@ -15,7 +15,7 @@ import yaml
 
 from lb_consensus import bags
 from lb_consensus.core import workload
-from lb_consensus.core.scenario import parse_scenario, Scenario, ScenarioError
+from lb_consensus.core.scenario import MODES, parse_scenario, Scenario, ScenarioError
 
 __all__ = ['AnalysisError', 'ArrivedJobs', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES', 'load_run']
 
@@ -408,10 +408,11 @@ def _scenario(path: Path, info: bags.BagInfo, control: _Control | None,
     except (ScenarioError, yaml.YAMLError) as err:
         raise AnalysisError(f'{path}: the scenario in the bag is not valid: '
                             f'{str(err).splitlines()[0]}') from None
-    mode = (control.mode if control else '') or custom.get(bags.SCENARIO_KEYS['mode'], '') \
+    given = (control.mode if control else '') or custom.get(bags.SCENARIO_KEYS['mode'], '') \
         or scenario.protocol.mode
-    if mode not in ('paper', 'jobs'):
-        warnings.append(f'mode {mode!r} in the bag is not paper or jobs: the scenario\'s '
+    mode = next((m for m in MODES if m == given), None)
+    if mode is None:
+        warnings.append(f'mode {given!r} in the bag is not paper or jobs: the scenario\'s '
                         f'{scenario.protocol.mode!r} is used')
         mode = scenario.protocol.mode
     return replace(scenario, protocol=replace(scenario.protocol, mode=mode))

@@ -19,9 +19,12 @@ import math
 import os
 from pathlib import Path
 import sys
-from typing import Any, Sequence
+from typing import Sequence, TYPE_CHECKING
 
 from lb_consensus.cli.errors import command, Parser, UsageError
+
+if TYPE_CHECKING:
+    from lb_consensus.analysis import AnalysisResult
 
 __all__ = ['main', 'default_out']
 
@@ -52,7 +55,7 @@ def default_out(bag: Path, suffix: str = 'analysis') -> Path:
     return Path('runs') / 'analysis' / name
 
 
-def _analyse(bag: Path, eps: tuple[float, ...]) -> dict[str, Any]:
+def _analyse(bag: Path, eps: tuple[float, ...]) -> AnalysisResult:
     from lb_consensus import analysis
     run = analysis.load_run(bag)
     for w in run.warnings:

@@ -277,6 +277,7 @@ def _judge(case: str, bag: Path, work: Path, *, eps: float, fault_at: int,
 
     run = analysis.load_run(bag)
     led = analysis.ledger(run)
+    assert led['kind'] == 'jobs', 'lb-faults launches every case in jobs mode'
     q = np.nan_to_num(run.filled('queue_length'))
     p = np.broadcast_to(np.asarray(run.scenario.agents.productivity, float), q.shape)
     logs = Path(f'{bag}.logs')
