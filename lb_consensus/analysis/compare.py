@@ -24,33 +24,35 @@ __all__ = ['A3Assumption', 'Assumption', 'Assumptions', 'Comparison', 'DelayAssu
 class Distance(TypedDict):
     """||x_t - xbar(tau_t)||^2 of the measured loads to an averaged model's trajectory."""
 
-    max: float
-    tick_of_max: int
-    final: float
-    mean: float
-    mean_first_half: float
-    mean_second_half: float
-    slope_per_tick: float
-    trend: str                        # 'growing', 'shrinking' or 'flat'
-    series: np.ndarray                # (T,)
-    disagreement_max: float           # the same without the common level
-    disagreement_final: float
-    disagreement_series: np.ndarray
-    level_offset_final: float
+    max: float  # max over ticks of ||x_t - xbar(tau_t)||^2 (loads^2)
+    tick_of_max: int  # the tick of that max
+    final: float  # at the last tick
+    mean: float  # mean over the ticks
+    mean_first_half: float  # mean over the first half of the ticks
+    mean_second_half: float  # mean over the second half of the ticks
+    slope_per_tick: float  # least-squares slope of the series, per tick (0: T <= 2)
+    trend: str  # 'growing' (2nd half > 2x 1st), 'shrinking' (< 0.5x) or 'flat'
+    series: np.ndarray  # (T,) per tick
+    disagreement_max: float  # the same without the common level (mean load removed)
+    disagreement_final: float  # at the last tick, without the common level
+    disagreement_series: np.ndarray  # (T,) per tick, without the common level
+    level_offset_final: float  # mean measured load - mean model load at the last tick
 
 
 class TimeToEps(TypedDict):
     """The paper's T(eps) for one variant (from the theory report)."""
 
-    T_tau: float | None
-    T_ticks: float | None
-    T_first_tick: int | None
-    T33_ticks: float | None
+    T_tau: float | None  # T(eps), tau units; None: no lambda2 or no x*
+    T_ticks: float | None  # T_tau / alpha, ticks; None: decreasing step, or as T_tau
+    T_first_tick: int | None  # first tick with tau_t >= T_tau; None as T_tau
+    T33_ticks: float | None  # T33-1's T(eps / 4) in ticks; None as T_ticks
 
 
 class TimesToEps(TypedDict):
-    printed: TimeToEps | None         # x* = mean x0
-    protocol: TimeToEps | None        # x* of the Lemma
+    """The paper's T(eps) of each variant, each with the x* the report uses for it."""
+
+    printed: TimeToEps | None  # x* = mean x0 (None: eps not in the report)
+    protocol: TimeToEps | None  # x* of the Lemma (None: eps not in the report)
 
 
 class ModelComparison(TypedDict, total=False):
@@ -60,77 +62,89 @@ class ModelComparison(TypedDict, total=False):
     values of ``step_condition`` (per variant) are parts of it.
     """
 
-    trajectory: np.ndarray            # (T, n) averaged loads
-    distance: Distance
-    averaged_time_to_eps: dict[str, int | None]   # str(eps) ->
-    error: str
-    theory: Mapping[str, Any]
-    T: dict[str, TimesToEps]          # str(eps) ->
-    abs_re_lambda2: dict[str, Any]    # variant ->
-    step_condition: dict[str, Mapping[str, Any]]  # variant ->
-    a3: Mapping[str, Any]
-    theory_error: str
+    trajectory: np.ndarray  # (T, n) averaged loads (discrete, protocol variant); unless error
+    distance: Distance  # measured loads to the trajectory; unless error
+    averaged_time_to_eps: dict[str, int | None]  # str(eps) -> model's T(eps), ticks; unless error
+    error: str  # why the trajectory failed (then none of the 3 keys above)
+    theory: Mapping[str, Any]  # the lb-theory --json report; unless theory_error
+    T: dict[str, TimesToEps]  # str(eps) -> the paper's T(eps) per variant (with theory)
+    abs_re_lambda2: dict[str, Any]  # variant -> |Re lambda2| or None (with theory)
+    step_condition: dict[str, Mapping[str, Any]]  # variant -> StepConditionReport (with theory)
+    a3: Mapping[str, Any]  # the A3Check of the report (with theory)
+    theory_error: str  # why the theory report failed (then none of the 5 keys above)
 
 
 class Models(TypedDict):
-    nominal: ModelComparison          # the scenario in the bag
-    estimated: ModelComparison        # the scenario rebuilt from the estimates
+    """The run against the averaged model of the nominal and of the estimated scenario."""
+
+    nominal: ModelComparison  # the scenario in the bag
+    estimated: ModelComparison  # the scenario rebuilt from the estimates
 
 
 class Assumption(TypedDict):
     """One of the paper's assumptions: holds (None: not checked) and how it was checked."""
 
-    holds: bool | None
-    text: str
+    holds: bool | None  # None: not checked (missing data)
+    text: str  # how it was checked, in words
 
 
 class NoiseAssumption(Assumption):
-    nominal: NominalNoise
-    empirical_centred_z: float | None
-    empirical_holds: bool | None
+    """A2a: the measurement noise centred; ``holds`` by construction of its kind."""
+
+    nominal: NominalNoise  # the scenario's noise
+    empirical_centred_z: float | None  # NoiseEstimate.centred_z; None: not identifiable
+    empirical_holds: bool | None  # |centred_z| < 4; None: not identifiable
 
 
 class LinkAssumption(Assumption):
-    max_abs_z_frequency: float | None
+    """A2b: the random links independent; ``holds``: ``Independence.holds``."""
+
+    max_abs_z_frequency: float | None  # LinkEstimate.max_abs_z; None: no TopologyUpdate
 
 
 class DelayAssumption(Assumption):
-    observed_max: int | None
-    dmax: int
+    """A2d: the delays used within the scenario's max_delay."""
+
+    observed_max: int | None  # largest delay used, ticks; None: no LinkDelay
+    dmax: int  # the scenario's max_delay, ticks
 
 
 class A3Assumption(Assumption):
-    estimated_holds: bool | None
-    root: int | None
+    """A3: a spanning tree of E_max; ``holds`` for the nominal scenario."""
+
+    estimated_holds: bool | None  # A3 of the estimated scenario; None: its theory failed
+    root: int | None  # A3Check.root of the nominal scenario; None: no tree / theory failed
 
 
 class StepAssumption(Assumption):
-    alpha: float | None
-    bound: float | None
+    """The step condition alpha < 1 / d_max (nominal, protocol variant)."""
+
+    alpha: float | None  # alpha_0 of the protocol variant; None: theory failed
+    bound: float | None  # 1 / d_max; None: d_max = 0 or theory failed
 
 
 class Assumptions(TypedDict):
     """A1-A3 and the step condition; ``inside``: none of them violated."""
 
-    A1: Assumption
-    A2a: NoiseAssumption
-    A2b: LinkAssumption
-    A2c: Assumption
-    A2d: DelayAssumption
-    A3: A3Assumption
-    step: StepAssumption
-    inside: bool
+    A1: Assumption  # f(x, u) = u: always holds
+    A2a: NoiseAssumption  # the noise centred
+    A2b: LinkAssumption  # links independent; holds: Independence.holds
+    A2c: Assumption  # the weights b_ij deterministic: always holds
+    A2d: DelayAssumption  # delays within max_delay
+    A3: A3Assumption  # spanning tree (nominal scenario)
+    step: StepAssumption  # alpha < 1 / d_max (protocol variant, nominal)
+    inside: bool  # no holds is False (None counts as inside)
 
 
 class Comparison(TypedDict):
     """The run against the averaged models and the paper's T(eps)."""
 
-    eps: list[float]
-    models: Models
-    measured_time_to_eps: dict[str, int | None]   # str(eps) ->
-    mean_square_floor: float
-    x0_mismatch: float | None
-    assumptions: Assumptions
+    eps: list[float]  # the eps values compared
+    models: Models  # the run against each averaged model
+    measured_time_to_eps: dict[str, int | None]  # str(eps) -> measured T(eps), ticks; None: never
+    mean_square_floor: float  # max_i E(x_i - mean x)^2 over the last 50 ticks (loads^2)
+    x0_mismatch: float | None  # max_i |x_i(0) - x0_i|, measured vs scenario; None: no ticks
+    assumptions: Assumptions  # the paper's assumptions, checked
 
 
 # -- the averaged model from the estimates --------------------------------------------------

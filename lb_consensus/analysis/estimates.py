@@ -21,11 +21,11 @@ __all__ = ['DelayEstimate', 'EdgeFrequency', 'Estimates', 'Independence', 'LagCo
 class LinkDelays(TypedDict):
     """The delays agent ``target`` used for its neighbour ``source``."""
 
-    source: int
-    target: int
-    samples: int
-    counts: list[int]             # per delay 0, 1, .. (ticks)
-    p_k: list[float]
+    source: int  # the neighbour measured (j)
+    target: int  # the agent that measured it (i)
+    samples: int  # LinkDelay messages of this link
+    counts: list[int]  # per delay 0, 1, .. (ticks)
+    p_k: list[float]  # counts / samples: the link's empirical p_k
 
 
 class DelayEstimate(TypedDict):
@@ -35,65 +35,71 @@ class DelayEstimate(TypedDict):
     ``observed_max`` None.
     """
 
-    samples: int
-    negative: NotRequired[int]    # negative delays (counted as 0)
-    counts: NotRequired[list[int]]
-    p_k: list[float] | None
-    nominal: list[float]
-    nominal_max: int
-    observed_max: int | None
-    mean: NotRequired[float]
-    nominal_mean: NotRequired[float]
-    per_link: list[LinkDelays]
+    samples: int  # LinkDelay messages in the bag (0: none)
+    negative: NotRequired[int]  # negative delays (counted as 0); with LinkDelay samples
+    counts: NotRequired[list[int]]  # per delay 0, 1, .. (ticks), all links; with LinkDelay samples
+    p_k: list[float] | None  # counts / samples, empirical p_k; None: no LinkDelay
+    nominal: list[float]  # the scenario's p_k, k = 0..max_delay
+    nominal_max: int  # the scenario's max_delay, ticks
+    observed_max: int | None  # largest delay used, ticks; None: no LinkDelay
+    mean: NotRequired[float]  # mean delay used, ticks; with LinkDelay samples
+    nominal_mean: NotRequired[float]  # sum_k k p_k of the scenario, ticks; with LinkDelay samples
+    per_link: list[LinkDelays]  # per (source, target) link with samples (empty without LinkDelay)
 
 
 class EdgeFrequency(TypedDict):
     """How often a link of E_max was open against its probability."""
 
-    source: int
-    target: int
-    nominal: float
-    frequency: float
-    z: float                      # (frequency - nominal) / sd; inf for a fixed link missed
+    source: int  # sending agent j of link j -> i
+    target: int  # receiving agent i
+    nominal: float  # the scenario's probability that the link is open in a tick
+    frequency: float  # fraction of the observed ticks it was open
+    z: float  # (frequency - nominal) / sd; inf for a fixed link missed
 
 
 class PairCorrelation(TypedDict):
-    links: list[list[int]]        # [[source, target], [source, target]]
-    correlation: float
+    """Two random links: how correlated their open ticks are."""
+
+    links: list[list[int]]  # [[source, target], [source, target]]
+    correlation: float  # correlation of their open indicators over the observed ticks
 
 
 class LagCorrelation(TypedDict):
-    link: list[int]               # [source, target]
-    lag1_autocorrelation: float
+    """One random link: open in a tick against open in the one before."""
+
+    link: list[int]  # [source, target]
+    lag1_autocorrelation: float  # correlation of its open indicator with the tick before
 
 
 class Independence(TypedDict):
     """A2b: the random links independent (pairwise and over time) within 3 / sqrt(N)."""
 
-    pairs: list[PairCorrelation]  # the first 50
-    lag1: list[LagCorrelation]    # the first 50
-    bound_3_over_sqrt_N: float
-    holds: bool
-    random_links: int
+    pairs: list[PairCorrelation]  # the first 50 pairs of random links
+    lag1: list[LagCorrelation]  # the first 50 random links
+    bound_3_over_sqrt_N: float  # 3 / sqrt(N), N the ticks observed
+    holds: bool  # every |correlation| in pairs and lag1 (all of them) <= the bound
+    random_links: int  # E_max links with 0 < nominal < 1
 
 
 class LinkEstimate(TypedDict):
     """The link frequencies from TopologyUpdate (without any: only the first three keys)."""
 
-    ticks_observed: int
-    kind: str
-    edges: list[EdgeFrequency]
-    links_outside_E_max: NotRequired[int]
-    max_abs_z: NotRequired[float]
-    independence: NotRequired[Independence]
-    extra_pair_frequency: NotRequired[float | None]   # ring_random links only
-    extra_pair_nominal: NotRequired[float]
+    ticks_observed: int  # ticks with a TopologyUpdate in the bag (N)
+    kind: str  # the scenario's links.kind
+    edges: list[EdgeFrequency]  # per E_max link (empty without TopologyUpdate)
+    links_outside_E_max: NotRequired[int]  # open links not in E_max ('list' kind, else 0); N > 0
+    max_abs_z: NotRequired[float]  # max |z| over the edges; with N > 0
+    independence: NotRequired[Independence]  # A2b; with N > 0
+    extra_pair_frequency: NotRequired[float | None]  # ring_random only: observed per pair and tick
+    extra_pair_nominal: NotRequired[float]  # ring_random only: the scenario's pair probability
 
 
 class NominalNoise(TypedDict):
-    kind: str
-    sigma_own: float
-    sigma_neighbor: float
+    """The scenario's measurement noise."""
+
+    kind: str  # the scenario's measurement.noise
+    sigma_own: float  # the scenario's sigma of an agent's own measurement
+    sigma_neighbor: float  # the scenario's sigma of a neighbour's measurement
 
 
 class NoiseEstimate(TypedDict):
@@ -103,43 +109,43 @@ class NoiseEstimate(TypedDict):
     when there were too few).
     """
 
-    identifiable: bool
-    nominal: NominalNoise
-    samples: NotRequired[int]
-    sigma: NotRequired[float]
-    sigma_neighbor: NotRequired[float | None]
-    sigma_own: NotRequired[float | None]
-    residual_mean_over_sd: NotRequired[float]
-    centred_z: NotRequired[float]
-    residual_rms: NotRequired[float]
-    note: str
+    identifiable: bool  # False: no LinkDelay or fewer than 3 samples
+    nominal: NominalNoise  # the scenario's noise
+    samples: NotRequired[int]  # (agent, tick) residuals used; when LinkDelay is in the bag
+    sigma: NotRequired[float]  # pooled sigma (own = neighbour); when identifiable
+    sigma_neighbor: NotRequired[float | None]  # least squares; None: its variance came out < 0
+    sigma_own: NotRequired[float | None]  # least squares; None: its variance came out < 0
+    residual_mean_over_sd: NotRequired[float]  # mean of r / sd(r): the bias; when identifiable
+    centred_z: NotRequired[float]  # that mean / its standard error (~N(0, 1)); when identifiable
+    residual_rms: NotRequired[float]  # rms of the control residuals, work units; when identifiable
+    note: str  # how it was estimated, or why not
 
 
 class Latency(TypedDict):
     """Bag (recorder receive) time minus LoadStamped.header.stamp; only ``samples`` (0)
     without any."""
 
-    samples: int
-    mean_ms: NotRequired[float]
-    median_ms: NotRequired[float]
-    p95_ms: NotRequired[float]
-    p99_ms: NotRequired[float]
-    max_ms: NotRequired[float]
-    min_ms: NotRequired[float]
-    tick_ms: NotRequired[float]
-    over_half_tick: NotRequired[float]
-    per_agent_median_ms: NotRequired[list[float | None]]
-    note: NotRequired[str]
-    values_ms: NotRequired[np.ndarray]
+    samples: int  # LoadStamped with both stamps (0: none; then no other key)
+    mean_ms: NotRequired[float]  # mean latency, ms
+    median_ms: NotRequired[float]  # median latency, ms
+    p95_ms: NotRequired[float]  # 95th percentile, ms
+    p99_ms: NotRequired[float]  # 99th percentile, ms
+    max_ms: NotRequired[float]  # largest latency, ms
+    min_ms: NotRequired[float]  # smallest latency, ms
+    tick_ms: NotRequired[float]  # the tick period, ms
+    over_half_tick: NotRequired[float]  # fraction of the samples over half a tick
+    per_agent_median_ms: NotRequired[list[float | None]]  # per agent (None: no sample)
+    note: NotRequired[str]  # what is measured, in words
+    values_ms: NotRequired[np.ndarray]  # (samples,) every latency, ms
 
 
 class Estimates(TypedDict):
     """What the run shows of its environment."""
 
-    delays: DelayEstimate
-    links: LinkEstimate
-    noise: NoiseEstimate
-    latency: Latency
+    delays: DelayEstimate  # p_k from LinkDelay
+    links: LinkEstimate  # link frequencies from TopologyUpdate
+    noise: NoiseEstimate  # sigma from the control residuals
+    latency: Latency  # recorder receive time - LoadStamped stamp
 
 
 # -- estimates ------------------------------------------------------------------------------

@@ -20,19 +20,19 @@ __all__ = ['AgentCheck', 'BatchCounts', 'FINDINGS', 'Finding', 'FindingCounts', 
 class WorkLedger(TypedDict):
     """Paper (fluid) mode: where the work went (the fluid protocol creates and destroys it)."""
 
-    kind: Literal['work']
-    mode: Literal['paper']
-    note: str
-    initial_work: float
-    arrived_work: float
-    completed_work: float
-    queued_work: float
-    created_work: float       # queued + completed - initial - arrived
-    sum_of_controls: float
-    clipped_work: float       # created - sum of controls: the clipping at 0
-    per_agent_created: list[float]
-    balanced: bool            # always True: work is not conserved by design
-    problems: list[str]       # always empty
+    kind: Literal['work']  # 'work': the fluid work ledger
+    mode: Literal['paper']  # the run was in paper (fluid) mode
+    note: str  # why work is not conserved, in words
+    initial_work: float  # sum of the initial queues (scenario), work units
+    arrived_work: float  # work of batches applied before each agent's last LoadStamped
+    completed_work: float  # work served, from each agent's last LoadStamped, work units
+    queued_work: float  # sum of the queues in each agent's last LoadStamped, work units
+    created_work: float  # queued + completed - initial - arrived, work units
+    sum_of_controls: float  # sum of the controls the agents applied (LoadStamped.control)
+    clipped_work: float  # created - sum of controls: the clipping at 0
+    per_agent_created: list[float]  # created_work per agent
+    balanced: bool  # always True: work is not conserved by design
+    problems: list[str]  # always empty
 
 
 # what the job-by-job replay can find wrong with a job
@@ -45,100 +45,104 @@ FINDINGS: tuple[Finding, ...] = ('double_completion', 'wrong_agent', 'lost', 'fr
 class FindingCounts(TypedDict):
     """Per kind of finding, how many."""
 
-    double_completion: int
-    wrong_agent: int
-    lost: int
-    from_nowhere: int
-    moved_by_non_holder: int
+    double_completion: int  # a job completed more than once
+    wrong_agent: int  # a job completed by an agent that did not hold it (or in flight)
+    lost: int  # a job neither completed, in flight nor in its holder's reported queue
+    from_nowhere: int  # a job sent or completed (or reported queued) that never arrived
+    moved_by_non_holder: int  # a job sent by an agent that did not hold it (or done)
 
 
 class FindingLists(TypedDict):
     """Per kind of finding, the first ``max_listed`` of them (one line each, by job id)."""
 
-    double_completion: list[str]
-    wrong_agent: list[str]
-    lost: list[str]
-    from_nowhere: list[str]
-    moved_by_non_holder: list[str]
+    double_completion: list[str]  # the first 50, one line each
+    wrong_agent: list[str]  # the first 50, one line each
+    lost: list[str]  # the first 50, one line each
+    from_nowhere: list[str]  # the first 50, one line each
+    moved_by_non_holder: list[str]  # the first 50, one line each
 
 
 class LedgerStatus(TypedDict):
     """Where the jobs are at the end of the bag."""
 
-    arrived: int
-    initial: int
-    new: int
-    completed: int
-    in_flight: int
-    queued: int
-    accounted: int            # completed + in flight + queued + lost
+    arrived: int  # jobs that arrived: initial + new
+    initial: int  # jobs of the initial queues
+    new: int  # jobs of arrival batches
+    completed: int  # jobs completed at least once
+    in_flight: int  # jobs in a transfer not yet accepted at the end
+    queued: int  # jobs in a queue at the end (less the lost ones)
+    accounted: int  # completed + in flight + queued + lost
 
 
 class HeldAtEnd(TypedDict):
     """One agent at the end of the bag: jobs it holds queued, and in its pending transfers."""
 
-    agent: int
-    queued: int
-    in_flight_from: int
+    agent: int  # agent id
+    queued: int  # jobs in its queue
+    in_flight_from: int  # jobs in transfers it sent, not yet accepted
 
 
 class AgentCheck(TypedDict):
     """One agent's last LoadStamped against the queue and pending count the bag gives it."""
 
-    agent: int
-    tick: int | None                 # of its last LoadStamped (None: it published none)
-    reported_queued: int | None
-    reconstructed_queued: int
-    reported_pending: int | None
-    pending_low: int
-    pending_high: int
-    pending_ok: bool
-    ok: bool
+    agent: int  # agent id
+    tick: int | None  # of its last LoadStamped (None: it published none)
+    reported_queued: int | None  # jobs_queued in that LoadStamped (None: none or no value)
+    reconstructed_queued: int  # jobs queued then, rebuilt from the bag's events
+    reported_pending: int | None  # transfers_pending in that LoadStamped (None: none or no value)
+    pending_low: int  # fewest transfers pending the bag allows then
+    pending_high: int  # most transfers pending the bag allows then
+    pending_ok: bool  # reported_pending in [pending_low, pending_high] (True if None)
+    ok: bool  # reported_queued == reconstructed_queued and pending_ok
 
 
 class MissingMessages(TypedDict):
     """JobTransfer and JobArrivals the bag misses (ids are 0, 1, .. per sender / run)."""
 
-    missing_transfers: int
-    missing_batches: int
-    transfers_by_sender: list[str]
-    batch_ids: list[int]             # the first 1000
-    text: str                        # '' when nothing is missing
+    missing_transfers: int  # JobTransfer ids missing below each sender's largest id
+    missing_batches: int  # JobArrivals batch ids missing below the largest id
+    transfers_by_sender: list[str]  # per sender, 'agent S: ids a-b,c' of the missing transfers
+    batch_ids: list[int]  # the first 1000 missing batch ids
+    text: str  # '' when nothing is missing
 
 
 class TransferCounts(TypedDict):
-    sent: int                        # distinct (sender, transfer_id)
-    copies: int                      # JobTransfer messages, copies included
-    accepted: int
-    refused: int
-    acks_total: int
-    jobs_moved: int
+    """The JobTransfer messages and their TransferAcks."""
+
+    sent: int  # distinct (sender, transfer_id)
+    copies: int  # JobTransfer messages, copies included
+    accepted: int  # transfers whose first ack accepted them
+    refused: int  # transfers refused (their first ack, no accepting one)
+    acks_total: int  # TransferAck messages, all
+    jobs_moved: int  # jobs in the accepted transfers the bag holds
 
 
 class BatchCounts(TypedDict):
-    sent: int
-    acked: int
-    unacked: int
+    """The JobArrivals batches and their ArrivalAcks."""
+
+    sent: int  # JobArrivals batches in the bag
+    acked: int  # distinct batch ids with an ArrivalAck
+    unacked: int  # batches in the bag without an ArrivalAck
 
 
 class JobLedger(TypedDict):
     """Jobs mode: every job completed once, queued or in flight (``balanced`` says all)."""
 
-    kind: Literal['jobs']
-    mode: Literal['jobs']
-    balanced: bool
-    status: LedgerStatus
-    bag_complete: bool
-    arrival_acks_inferred: int
-    unverified: list[str]
-    held_at_end: list[HeldAtEnd]
-    missing: MissingMessages
-    counts: FindingCounts
-    listed: FindingLists
-    problems: list[str]
-    per_agent: list[AgentCheck]
-    transfers: TransferCounts
-    arrival_batches: BatchCounts
+    kind: Literal['jobs']  # 'jobs': the job-by-job ledger
+    mode: Literal['jobs']  # the run was in jobs mode
+    balanced: bool  # no finding and no problem: every job accounted for
+    status: LedgerStatus  # where the jobs are at the end of the bag
+    bag_complete: bool  # no JobTransfer / JobArrivals missing, no ArrivalAck inferred
+    arrival_acks_inferred: int  # arrival batches applied whose ArrivalAck the bag misses
+    unverified: list[str]  # agents that stopped early: their last report, not checked
+    held_at_end: list[HeldAtEnd]  # per agent, the jobs it holds at the end
+    missing: MissingMessages  # messages the bag misses
+    counts: FindingCounts  # per kind of finding, how many
+    listed: FindingLists  # per kind of finding, the first 50
+    problems: list[str]  # one line each: missing messages, duplicate ids, unknown acks, pending
+    per_agent: list[AgentCheck]  # per agent, its last LoadStamped against the bag
+    transfers: TransferCounts  # JobTransfer / TransferAck counts
+    arrival_batches: BatchCounts  # JobArrivals / ArrivalAck counts
 
 
 Ledger = WorkLedger | JobLedger

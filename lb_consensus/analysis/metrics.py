@@ -15,47 +15,47 @@ __all__ = ['FinalFigures', 'Metrics', 'Sojourn', 'SojournStats', 'metrics']
 class FinalFigures(TypedDict):
     """The figures of the last tick."""
 
-    err: float
-    max_dev: float
-    xbar: float
-    queued_work: float
-    jobs_in_queue: int
+    err: float  # Err(t) at the last tick, x* = xbar
+    max_dev: float  # |D(t)| = max_i |x_i - xbar| at the last tick
+    xbar: float  # sum q / sum p at the last tick
+    queued_work: float  # sum of the queues at the last tick, work units
+    jobs_in_queue: int  # jobs queued at the last tick (0 in paper mode)
 
 
 class SojournStats(TypedDict):
     """Sojourn times (completion tick - arrival tick) of completed jobs; only ``completed``
     when none completed."""
 
-    completed: int
-    mean: NotRequired[float]
-    median: NotRequired[float]
-    p95: NotRequired[float]
-    max: NotRequired[float]
+    completed: int  # jobs completed (first completion of each id, matched to its arrival)
+    mean: NotRequired[float]  # mean sojourn, ticks (when completed > 0)
+    median: NotRequired[float]  # median sojourn, ticks (when completed > 0)
+    p95: NotRequired[float]  # 95th percentile, ticks (when completed > 0)
+    max: NotRequired[float]  # longest sojourn, ticks (when completed > 0)
 
 
 class Sojourn(SojournStats):
     """All completed jobs, and the initial and new ones apart (when any completed)."""
 
-    initial_jobs: NotRequired[SojournStats]
-    new_jobs: NotRequired[SojournStats]
-    values: NotRequired[np.ndarray]      # per completed job, float64 ticks
+    initial_jobs: NotRequired[SojournStats]  # the initial jobs alone (when some job completed)
+    new_jobs: NotRequired[SojournStats]  # the jobs of arrival batches alone (when some completed)
+    values: NotRequired[np.ndarray]  # per completed job, float64 ticks (when some completed)
 
 
 class Metrics(TypedDict):
     """Per-tick arrays over ticks 0..T-1 (``x``, ``q``: (T, n)) and the run's figures."""
 
-    ticks: np.ndarray
-    x: np.ndarray                 # loads q / p
-    q: np.ndarray                 # queues, missing ticks carry the last value
-    xbar: np.ndarray              # sum q / sum p
-    err: np.ndarray               # Err(t)
-    max_dev: np.ndarray           # |D(t)|
-    queued_work: np.ndarray
-    jobs_in_queue: np.ndarray
-    transfers_pending: np.ndarray
-    makespan: int | None          # None: the queues did not empty within the bag
-    sojourn: Sojourn | None       # jobs mode only
-    final: FinalFigures
+    ticks: np.ndarray  # (T,) 0..T-1
+    x: np.ndarray  # (T, n) loads q / p
+    q: np.ndarray  # (T, n) queues, work units; missing ticks carry the last value
+    xbar: np.ndarray  # (T,) sum q / sum p
+    err: np.ndarray  # (T,) Err(t), x* = xbar
+    max_dev: np.ndarray  # (T,) |D(t)| = max_i |x_i - xbar|
+    queued_work: np.ndarray  # (T,) sum of the queues, work units
+    jobs_in_queue: np.ndarray  # (T,) jobs queued, all agents (0 in paper mode)
+    transfers_pending: np.ndarray  # (T,) transfers sent and not yet acknowledged, all agents
+    makespan: int | None  # tick all queues empty, >= last arrival; None: not in the bag
+    sojourn: Sojourn | None  # jobs mode only; None in paper mode
+    final: FinalFigures  # the figures of the last tick
 
 
 # -- metrics --------------------------------------------------------------------------------

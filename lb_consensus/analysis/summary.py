@@ -20,11 +20,11 @@ _VARIANTS: tuple[Literal['printed', 'protocol'], ...] = ('printed', 'protocol')
 class AnalysisResult(TypedDict):
     """The whole analysis of a run (arrays included; ``report.numbers`` is its JSON)."""
 
-    run: Run
-    metrics: Metrics
-    ledger: Ledger
-    estimates: Estimates
-    compare: Comparison
+    run: Run  # the bag read back; the JSON has its RunSummary instead
+    metrics: Metrics  # per-tick arrays and figures; the JSON keeps final, makespan, sojourn
+    ledger: Ledger  # jobs mode: JobLedger; paper mode: WorkLedger (see 'kind')
+    estimates: Estimates  # delays, links, noise and latency the bag shows
+    compare: Comparison  # the run against the averaged models and the paper's T(eps)
 
 
 # -- everything ---------------------------------------------------------------------------

@@ -519,19 +519,19 @@ class _Network:
 class Sojourn(TypedDict):
     """Sojourn times (completion - arrival, ticks) of the jobs completed, all replicas."""
 
-    completed: int
-    mean: float
-    median: float
-    p95: float
-    max: float
+    completed: int  # jobs completed, summed over the replicas
+    mean: float  # mean sojourn time, ticks
+    median: float  # median sojourn time, ticks
+    p95: float  # 95th percentile of the sojourn times, ticks
+    max: float  # longest sojourn time, ticks
 
 
 class TheoryFit(TypedDict):
     """The run against the averaged model: mean square distance per tick, its max and end."""
 
-    mse_max: float
-    mse_final: float
-    mse_max_per_agent: float
+    mse_max: float  # max over t of the replica mean ||x(t) - averaged(t)||^2 (loads^2)
+    mse_final: float  # the same at the last tick
+    mse_max_per_agent: float  # mse_max / n
 
 
 class SimTheory(TheoryFit):
@@ -544,45 +544,45 @@ class SimTheory(TheoryFit):
 class SimExtra(TypedDict, total=False):
     """Mode-specific facts of a run (the summary's last keys)."""
 
-    noise_sampling: Literal['link', 'agent']  # how the noise was drawn
-    workers: int  # fluid: processes for the replica blocks
-    replica_blocks: int  # fluid: blocks of BLOCK replicas (one random stream each)
-    arriving_jobs: int  # jobs: jobs that arrived in ticks 0..T
-    initial_jobs: int  # jobs: jobs the initial queues were split into
+    noise_sampling: Literal['link', 'agent']  # how the noise was drawn (jobs mode: always 'link')
+    workers: int  # fluid (paper) mode: processes for the replica blocks
+    replica_blocks: int  # fluid (paper) mode: blocks of 16 replicas (one random stream each)
+    arriving_jobs: int  # jobs mode: jobs that arrived in ticks 0..ticks
+    initial_jobs: int  # jobs mode: jobs the initial queues were split into
 
 
 class _SimSummaryRequired(TypedDict):
     """The keys every summary has."""
 
-    scenario: str
-    mode: Mode
-    redistribution: bool
-    seed: int
-    agents: int
-    ticks: int
-    replicas: int
-    jobs: int
+    scenario: str  # scenario name
+    mode: Mode  # the mode that ran: 'paper' fluid Nat_12, 'jobs' whole jobs
+    redistribution: bool  # False: the no-transfer baseline
+    seed: int  # the scenario seed
+    agents: int  # n, the number of agents
+    ticks: int  # ticks simulated
+    replicas: int  # Monte Carlo replicas
+    jobs: int  # arriving jobs in ticks 0..ticks (jobs mode: plus the initial jobs)
     makespan: float | int | None  # one replica: its tick; several: the mean; None: unfinished
-    makespan_finished_replicas: int
-    wall_s: float
-    agent_ticks_per_s: float | None
-    final_err: float
-    final_max_dev: float
-    peak_max_dev: float
-    mean_max_dev: float
-    final_xbar: float
-    initial_work: float
-    arrived_work: float
-    served_work: float
-    final_queued_work: float
-    work_created: float
-    work_clipped: float
+    makespan_finished_replicas: int  # replicas whose queues all emptied after the last arrival
+    wall_s: float  # wall-clock time of the simulation, seconds
+    agent_ticks_per_s: float | None  # agents * ticks * replicas / wall_s; None: wall_s was 0
+    final_err: float  # Err(t) at the last tick, x* = sum q / sum p (load units)
+    final_max_dev: float  # |D(t)| = max_i |x_i - xbar| at the last tick (load units)
+    peak_max_dev: float  # max over ticks of the replica-mean |D(t)|
+    mean_max_dev: float  # |D(t)| averaged over all ticks and replicas
+    final_xbar: float  # xbar = sum q / sum p at the last tick
+    initial_work: float  # work in the initial queues at tick 0, work units
+    arrived_work: float  # work that arrived in ticks 0..ticks, work units
+    served_work: float  # work served by the end, work units
+    final_queued_work: float  # work still queued at the end, work units
+    work_created: float  # fluid: sum of p_i u_i, work the protocol created (0 in jobs mode)
+    work_clipped: float  # fluid: work added by clipping queues at 0 (0 in jobs mode)
 
 
 class SimSummary(_SimSummaryRequired, SimExtra, total=False):
     """``SimResult.summary()`` (summary.json, lb-sim --json): replica means at the end."""
 
-    final_jobs_in_queue: float  # jobs mode
+    final_jobs_in_queue: float  # jobs mode: jobs queued at the end (replica mean)
     sojourn: Sojourn  # jobs mode, when some job completed
     theory: TheoryFit  # with the theory comparison (redistribution on)
 

@@ -100,94 +100,94 @@ class StepCondition(TypedDict):
 class StepConditionReport(TypedDict):
     """``StepCondition`` in the report: an infinite bound is None (JSON has no inf)."""
 
-    alpha: float | None
-    d_max: float | None
-    bound: float | None
-    holds: bool
-    generator_d_max: float | None
-    generator_bound: float | None
-    generator_holds: bool
+    alpha: float | None  # alpha_0 (the constant alpha, or a / b)
+    d_max: float | None  # max_i sum_j a_max^{ij} over all delay columns (Nat_dmax)
+    bound: float | None  # 1 / d_max; None when d_max = 0 (infinite)
+    holds: bool  # alpha * d_max < 1
+    generator_d_max: float | None  # max_i |G_0[i, i]|
+    generator_bound: float | None  # 1 / generator_d_max; None when it is 0 (infinite)
+    generator_holds: bool  # alpha * generator_d_max < 1
 
 
 class A3Check(TypedDict):
     """``a3_check``: a spanning tree of (N, E_max) and a nonzero A_max entry per link."""
 
-    spanning_tree: bool
-    root: int | None  # the smallest agent of the one source component
-    source_components: int
-    links: int
-    links_without_entry: int
-    holds: bool
+    spanning_tree: bool  # (N, E_max) has a spanning tree: exactly one source component
+    root: int | None  # smallest agent of the one source component; None: no spanning tree
+    source_components: int  # strongly connected components with no link coming in from outside
+    links: int  # ordered pairs j -> i with P(j -> i) > 0 (the links of E_max)
+    links_without_entry: int  # links of E_max whose A_max entries are all 0 (every delay k)
+    holds: bool  # A3: spanning tree and links_without_entry == 0
 
 
 class ConsensusTime(TypedDict):
     """One T(eps) entry of a variant: for one eps and one x*; None where lambda2 or x* is."""
 
-    eps: float
-    x_star: XStarName
-    x_star_value: float | None
-    T_tau: float | None  # NL_Teps, tau units
-    T_ticks: float | None  # tau / alpha (constant step only)
-    T_first_tick: int | None  # first tick t with tau_t >= T_tau
-    T33_tau: float | None  # T33-1's T(eps / 4)
-    T33_ticks: float | None
-    T33_first_tick: int | None
+    eps: float  # the eps of T(eps)
+    x_star: XStarName  # which x* candidate x_star_value is (see XStarReport)
+    x_star_value: float | None  # that x* (a load); None: the candidate is undefined (lemma)
+    T_tau: float | None  # T(eps) by NL_Teps, tau units (0: x0 is already an eps-consensus)
+    T_ticks: float | None  # T_tau / alpha in ticks; None for a decreasing step
+    T_first_tick: int | None  # first tick t with tau_t >= T_tau; None beyond 10^15 ticks
+    T33_tau: float | None  # T33-1's T(eps / 4), tau units
+    T33_ticks: float | None  # T33_tau / alpha in ticks; None for a decreasing step
+    T33_first_tick: int | None  # first tick t with tau_t >= T33_tau; None beyond 10^15 ticks
 
 
 class CollapsedReport(TypedDict):
     """The collapsed n x n generator's eigenvalues, as [re, im] pairs."""
 
-    eigenvalues: list[list[float]]
-    lambda2: list[float] | None
+    eigenvalues: list[list[float]]  # [re, im] pairs of sum_k G_k (n), by decreasing real part
+    lambda2: list[float] | None  # [re, im] of its lambda2; None: no eigenvalue off the axis
 
 
 class DiscreteReport(TypedDict):
     """The averaged discrete model's spectral radius at alpha_0."""
 
-    alpha: float
-    spectral_radius: float
-    converges: bool
+    alpha: float  # alpha_0 (the constant alpha, or a / b for a decreasing step)
+    spectral_radius: float  # max |1 + alpha mu| over the nonzero eigenvalues mu of K
+    converges: bool  # spectral_radius < 1
 
 
 class XStarReport(TypedDict):
     """``ConsensusValues`` in the report (JSON: the limit as a list, no left eigenvector)."""
 
-    mean_x0: float
-    lemma: float | None
-    work_conserving: float
-    null_dimension: int
-    limit: list[float] | None
-    limit_is_consensus: bool | None
+    mean_x0: float  # mean of the initial loads x0 (the x* of the paper's T)
+    lemma: float | None  # z^T x0 / z^T 1, z the left null vector; None: null_dimension != 1
+    work_conserving: float  # sum q0 / sum p (the balanced load; the jobs-mode consensus)
+    null_dimension: int  # dimension of the null space of the collapsed generator sum_k G_k
+    limit: list[float] | None  # (n,) limit loads of the discrete model; None: null dim != 1
+    limit_is_consensus: bool | None  # right null vector constant (None: null_dimension != 1)
 
 
 class VariantReport(TypedDict):
     """One variant's part of ``analyse``: spectrum, x*, T(eps) entries, step condition."""
 
     generator: str  # which generator, in words
-    dimension: int
-    eigenvalues: list[list[float]]  # [re, im] pairs, by decreasing real part
-    lambda2: list[float] | None
-    abs_re_lambda2: float | None
-    zero_eigenvalues: int
-    unstable_eigenvalues: int
-    collapsed: CollapsedReport
-    discrete: DiscreteReport
-    x_star: XStarReport
-    conserves_work: bool
-    consensus_is_equilibrium: bool
+    dimension: int  # n_bar = n (max_delay + 1); n when the collapsed one stands in (note)
+    eigenvalues: list[list[float]]  # of K, [re, im] pairs, by decreasing real part
+    lambda2: list[float] | None  # [re, im]; None: no eigenvalue with |Re| above the tolerance
+    abs_re_lambda2: float | None  # |Re lambda2|, per tau; None with lambda2
+    zero_eigenvalues: int  # eigenvalues of K with |mu| <= the tolerance
+    unstable_eigenvalues: int  # eigenvalues of K with Re mu > the tolerance
+    collapsed: CollapsedReport  # the delay-free n x n generator sum_k G_k
+    discrete: DiscreteReport  # the averaged discrete model Z_{t+1} = M(alpha_0) Z_t
+    x_star: XStarReport  # the x* candidates and the limit (no service, no arrivals)
+    conserves_work: bool  # p^T sum_k G_k = 0: sum p_i x_i is invariant
+    consensus_is_equilibrium: bool  # sum_k G_k 1 = 0: equal loads stay equal
     T: list[ConsensusTime]  # per eps, per x* (mean_x0, lemma, work_conserving)
-    step_condition: StepConditionReport
-    note: str
+    step_condition: StepConditionReport  # alpha_0 < 1 / d_max for this variant
+    note: str  # '' or why the collapsed generator stands in for K
 
 
 class StepReport(TypedDict):
     """The scenario's step size."""
 
-    kind: StepKind
-    alpha: float
-    a: float
-    b: float
-    max_alpha: float
+    kind: StepKind  # 'constant': alpha; 'decreasing': alpha_t = a / (t + b)
+    alpha: float  # the constant step (used only for kind constant)
+    a: float  # numerator of a / (t + b) (used only for kind decreasing)
+    b: float  # offset of a / (t + b) in ticks (used only for kind decreasing)
+    max_alpha: float  # alpha_0: alpha, or a / b for a decreasing step
 
 
 class PaperSixNode(TypedDict):
@@ -201,26 +201,26 @@ class PaperSixNode(TypedDict):
 class PaperSixNodeReport(TypedDict):
     """``PaperSixNode`` in the report: the T keys as strings (JSON object keys)."""
 
-    eigenvalues: list[list[float]]
-    abs_re_lambda2: float
-    T: dict[str, float]
+    eigenvalues: list[list[float]]  # the paper's eigenvalues of the 12 x 12 K, [re, im]
+    abs_re_lambda2: float  # the paper's rounded |Re lambda2| (0.7737)
+    T: dict[str, float]  # str(eps) -> the paper's T(eps), tau units
 
 
 class TheoryReport(TypedDict):
     """``analyse``: the scenario's numbers, A3 and one report per variant (lb-theory --json)."""
 
-    scenario: str
-    n: int
-    max_delay: int
-    delay_probabilities: list[float]
-    weights: WeightRule
-    mode: Mode
-    step: StepReport
-    eps: list[float]
-    initial_loads: list[float]
-    a3: A3Check
-    variants: dict[Variant, VariantReport]
-    paper_six_node: PaperSixNodeReport
+    scenario: str  # scenario name
+    n: int  # number of agents
+    max_delay: int  # d_max of the measurements: the largest delay, ticks
+    delay_probabilities: list[float]  # p_k for k = 0..max_delay (per-link overrides not shown)
+    weights: WeightRule  # protocol.weights: the rule for b^{ij}
+    mode: Mode  # protocol.mode: 'paper' fluid Nat_12, 'jobs' whole jobs
+    step: StepReport  # the step size alpha_t
+    eps: list[float]  # the eps values T(eps) is given for
+    initial_loads: list[float]  # x0 = q0 / p per agent (initial jobs as expected work)
+    a3: A3Check  # assumption A3 on (N, E_max)
+    variants: dict[Variant, VariantReport]  # variant -> its numbers (the ones --variant asks for)
+    paper_six_node: PaperSixNodeReport  # the paper's printed six-node numbers, for comparison
 
 
 # The paper's printed numbers for the six-node case (Sec. IV-D): the eigenvalues of the
