@@ -9,6 +9,7 @@ the code.
 from __future__ import annotations
 
 import argparse
+import ast
 import inspect
 from pathlib import Path
 import re
@@ -94,10 +95,15 @@ def _section(td: type) -> list[str]:
 def _comments(td: type) -> dict[str, str]:
     """key -> the comment after its annotation in the class body (and its TypedDict bases)."""
     out: dict[str, str] = {}
-    for base in getattr(td, '__orig_bases__', ()):
-        if _is_typeddict(base):
-            out.update(_comments(base))
-    for line in inspect.getsource(td).splitlines():
+    source = inspect.getsource(td)
+    # TypedDict subclasses keep no __bases__ of TypedDicts: their names from the class line
+    head = ast.parse(source.strip()).body[0]
+    module = sys.modules[td.__module__]
+    for base in head.bases if isinstance(head, ast.ClassDef) else []:
+        found = getattr(module, base.id, None) if isinstance(base, ast.Name) else None
+        if _is_typeddict(found):
+            out.update(_comments(found))
+    for line in source.splitlines():
         found = re.match(r'\s+(\w+): [^#]*#\s*(.*)$', line)
         if found:
             out[found[1]] = found[2].replace('|', '\\|')
