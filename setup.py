@@ -15,6 +15,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'rosbags', 'ruamel.yaml',
                       'matplotlib'],
@@ -32,6 +33,7 @@ setup(
             'job_source = lb_consensus.nodes.job_source:main',
             'bag_recorder = lb_consensus.nodes.bag_recorder:main',
             'agent_host = lb_consensus.nodes.agent_host:main',
+            'run_coordinator = lb_consensus.nodes.run_coordinator:main',
             # command-line tools
             'lb-demo-exchange = lb_consensus.cli.demo_exchange:main',
             'lb-theory = lb_consensus.cli.theory:main',

@@ -14,8 +14,8 @@ MAX_FUNCTION_LINES = 80
 
 def test_ruff_finds_nothing():
     proc = subprocess.run([str(VENV_BIN / 'ruff'), 'check', '--no-cache', 'lb_consensus', 'test',
-                           'bench', 'scripts'], cwd=REPO, capture_output=True, text=True,
-                          timeout=120)
+                           'bench', 'scripts', 'launch'], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-1000:]
 
 

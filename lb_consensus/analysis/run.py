@@ -192,17 +192,28 @@ def _bag_info(path: Path) -> bags.BagInfo:
 
 
 def _lb_topics(path: Path, info: bags.BagInfo) -> dict[str, bags.TopicInfo]:
-    """The lb/ topics of lb_consensus_msgs types; AnalysisError without a LoadStamped one."""
+    """The lb/ topics of lb_consensus_msgs types, of one run (one namespace: /lb/... or
+    /<namespace>/lb/...); AnalysisError without a LoadStamped one or with several runs."""
     lb_topics = {t: i for t, i in info.topics.items()
-                 if t.lstrip('/').startswith('lb/') and i.msgtype.startswith(PKG)}
+                 if _run_namespace(t) is not None and i.msgtype.startswith(PKG)}
     if not lb_topics:
         names = ', '.join(sorted(info.topics)[:5]) or 'none'
         raise AnalysisError(f'{path}: not an lb_consensus bag: no lb/ topic of '
                             f'{bags.INTERFACE_PACKAGE} (topics: {names})')
+    spaces = sorted({_run_namespace(t) or '/' for t in lb_topics})
+    if len(spaces) > 1:
+        raise AnalysisError(f'{path}: the bag holds the lb/ topics of several runs (namespaces '
+                            f'{", ".join(spaces)}); record one run per bag')
     if not any(i.msgtype == PKG + 'LoadStamped' for i in lb_topics.values()):
         raise AnalysisError(f'{path}: no LoadStamped topic (lb/agent_<i>/load): nothing to '
                             'analyse')
     return lb_topics
+
+
+def _run_namespace(topic: str) -> str | None:
+    """'' for /lb/..., '/ns' for /ns/lb/..., None for a topic that is not a run's."""
+    head, sep, _ = ('/' + topic.lstrip('/')).partition('/lb/')
+    return head if sep else None
 
 
 # -- reading the bag: one decoder per message kind ------------------------------------------

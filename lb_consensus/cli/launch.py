@@ -36,11 +36,11 @@ from typing import Any
 
 from lb_consensus.core.scenario import load_scenario, Scenario
 from lb_consensus.cli.errors import command, Parser
-from lb_consensus.nodes.launch_plan import LaunchError, parse_agents, Plan, plan, shown
+from lb_consensus.nodes.launch_plan import LaunchError, parse_agents, Plan, plan, shown, \
+    Start
 
 __all__ = ['main']
 
-DISCOVERY_MARGIN_S = 0.5  # tick 0 this long after everyone is discovered
 # after the last tick, how long agents get to leave before they count as failed: their grace
 # period (3 ticks + 0.5 s), the flush of their publishers (5 s) and the exit watchdog (10 s;
 # its faulthandler backstop 15 s, nodes/common.py), with room for a busy machine
@@ -65,50 +65,6 @@ def _wait_exit(proc: subprocess.Popen, timeout: float) -> None:
         proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         pass
-
-
-def _recorder_hears_all(node) -> bool:
-    """Whether the bag recorder subscribes to every lb topic that has a publisher."""
-    for name, _ in node.get_topic_names_and_types():
-        if not name.startswith('/lb/') or name == '/lb/control':
-            continue
-        if not node.count_publishers(name):
-            continue
-        subs = node.get_subscriptions_info_by_topic(name)
-        if not any(info.node_name == 'bag_recorder' for info in subs):
-            return False
-    return True
-
-
-def _wait_for_discovery(node, executor, scenario: Scenario, *, recorder: bool,
-                        expected_control: int, timeout: float, procs,
-                        managers: int = 1) -> None:
-    """Until every agent's load topic has its readers (on every host), every node here reads
-    lb/control, and each host's topology manager publishes."""
-    from lb_consensus.nodes import topics
-
-    src, dst, _ = scenario.links.edge_arrays(scenario.n)
-    readers = {i: 0 for i in range(scenario.n)}
-    for s in src.tolist():
-        readers[s] += 1
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.1)
-        failed = [k for k, p in procs.items() if p.poll() is not None and p.returncode != 0]
-        if failed:
-            raise LaunchError(f'{failed[0]} exited with code {procs[failed[0]].returncode} '
-                              'before the start; see its log')
-        if node.count_subscribers(topics.CONTROL_TOPIC) < expected_control or \
-                node.count_publishers(topics.TOPOLOGY_TOPIC) < managers:
-            continue
-        if not all(node.count_subscribers(topics.load_topic(i)) >= readers[i] + int(recorder)
-                   for i in range(scenario.n)):
-            continue
-        if not recorder or _recorder_hears_all(node):
-            return
-    raise LaunchError(f'discovery did not complete within {timeout:.0f} s '
-                      f'({node.count_subscribers(topics.CONTROL_TOPIC)} of {expected_control} '
-                      'nodes hear lb/control)')
 
 
 @command('lb-launch')
@@ -141,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
                         help='agents drop each transfer, request and ack with probability P')
     parser.add_argument('--fault-duplicate', type=float, default=0.0, metavar='P',
                         help='agents send each of them twice with probability P')
+    parser.add_argument('--namespace', default='', metavar='NS',
+                        help='run every node under the ROS namespace NS (e.g. /run_a): '
+                        'runs in different namespaces do not hear each other')
     parser.add_argument('--discovery-timeout', type=float, default=None,
                         help='seconds to wait for discovery (default 20 + n / 20)')
     return _run(parser.parse_args(argv))
@@ -179,10 +138,27 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
     if (args.secondary or args.hosts > 1) and not args.agents:
         raise LaunchError('--secondary and --hosts need --agents (this host\'s share)')
     share = parse_agents(args.agents, scenario.n) if args.agents else None
+    args.namespace = _namespace(args.namespace)
     ticks = scenario.ticks
     if args.duration is not None:
         ticks = max(1, int(args.duration / args.tick_period))
     return scenario, ticks, share
+
+
+def _namespace(text: str) -> str:
+    """'' or an absolute ROS namespace ('run_a' -> '/run_a'); LaunchError if not valid."""
+    if not text:
+        return ''
+    from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
+
+    ns = '/' + text.strip('/') if text != '/' else ''
+    try:
+        validate_namespace(ns or '/')
+    except InvalidNamespaceException as err:
+        raise LaunchError(f'--namespace: {text!r} is not a ROS namespace: '
+                          f'{str(err).splitlines()[0]}') from None
+    return ns
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -197,17 +173,24 @@ def _run(args: argparse.Namespace) -> int:
              mode=args.mode, bag=bag, tick_period=args.tick_period,
              redistribution=not args.no_redistribution, journal=journal,
              faults=(args.fault_drop, args.fault_duplicate), agents=share,
-             job_source=not args.secondary)
+             job_source=not args.secondary, namespace=args.namespace,
+             start=None if args.secondary else Start(
+                 ticks=ticks, discovery_timeout=args.discovery_timeout or 0.0,
+                 topology_managers=args.hosts,
+                 # this launcher's own reader, and a topology manager per other host
+                 readers_elsewhere=1 + args.hosts - 1))
     kills = _parse_kills(args.kill, list(p.commands))
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     role = ' (secondary)' if args.secondary else (f' (primary of {args.hosts} hosts)'
                                                   if args.hosts > 1 else '')
     mine = f', agents {args.agents} here' if share is not None else ''
     print(f'lb-launch: {scenario.name}: {scenario.n} agents{mine}{role}, {ticks} ticks of '
           f'{args.tick_period:g} s, mode {args.mode or scenario.protocol.mode}, '
-          f'ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}; logs in {logs}')
+          f'ROS_DOMAIN_ID={os.environ.get("ROS_DOMAIN_ID", "0")}, discovery range '
+          f'{os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") or "SUBNET (unset)"}'
+          f'{", namespace " + args.namespace if args.namespace else ""}; logs in {logs}')
     for cmd in p.commands.values():
         print('  $ ' + shown(cmd))
+    (logs / 'commands.json').write_text(json.dumps(p.commands, indent=1))
     run = _Launch(args, scenario, p, logs, bag is not None)
     try:
         run.start_processes()
@@ -241,7 +224,7 @@ class _Launch:
         self.killed: list[str] = []
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = Node('lb_launch', context=self.context)
+        self.node = Node('lb_launch', namespace=args.namespace or None, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.t0 = time.monotonic()
@@ -258,41 +241,18 @@ class _Launch:
                                                 start_new_session=True)
 
     def start_run(self, ticks: int) -> tuple[int, int]:
-        """Tick 0 (ns) and the ticks: published here once all are discovered, or (on a
-        secondary host) the primary's."""
+        """Tick 0 (ns) and the ticks, from the RunControl of the run coordinator (started
+        here on the primary host, on another host's launcher with --secondary)."""
         from lb_consensus_msgs.msg import RunControl
-        from lb_consensus.nodes import topics
-        from lb_consensus.nodes.common import ns_to_stamp
         from lb_consensus.nodes.qos import RUN_CONTROL_QOS
 
-        args, node, procs = self.args, self.node, self.procs
-        timeout = args.discovery_timeout or 20.0 + self.scenario.n / 20
-        if args.secondary:
-            start_ns, ticks = _wait_for_start(node, self.executor, RunControl, RUN_CONTROL_QOS,
-                                              timeout=timeout, procs=procs)
-            print(f'lb-launch: the primary started the run; tick 0 at '
-                  f'{(start_ns - node.get_clock().now().nanoseconds) / 1e9:+.1f} s')
-            return start_ns, ticks
-        # who reads lb/control: every agent (or the one host of each agent_host process),
-        # the topology manager, the job source and the recorder here, and at least the
-        # topology manager of each other host
-        hosts = len([k for k in procs if k.startswith('agents_')])
-        here = hosts if hosts else len(self.agents)
-        expected = here + len(procs) - len(self.agents) + (args.hosts - 1)
-        _wait_for_discovery(node, self.executor, self.scenario, recorder=self.recorder,
-                            expected_control=expected, managers=args.hosts,
-                            timeout=timeout, procs=procs)
-        discovered = time.monotonic() - self.t0
-        pub = node.create_publisher(RunControl, topics.CONTROL_TOPIC, RUN_CONTROL_QOS)
-        start_ns = node.get_clock().now().nanoseconds + int(DISCOVERY_MARGIN_S * 1e9)
-        msg = RunControl(start_time=ns_to_stamp(start_ns), tick_period=args.tick_period,
-                         ticks=ticks, scenario_name=self.scenario.name,
-                         scenario_yaml=self.scenario.source,
-                         mode=args.mode or self.scenario.protocol.mode)
-        msg.header.stamp = node.get_clock().now().to_msg()
-        pub.publish(msg)
-        print(f'lb-launch: all {len(procs)} processes discovered in {discovered:.1f} s; '
-              f'tick 0 at +{DISCOVERY_MARGIN_S} s', flush=True)
+        timeout = self.args.discovery_timeout or 20.0 + self.scenario.n / 20
+        start_ns, ticks = _wait_for_start(self.node, self.executor, RunControl, RUN_CONTROL_QOS,
+                                          timeout=timeout, procs=self.procs, logs=self.logs)
+        who = 'the primary' if self.args.secondary else 'run_coordinator'
+        print(f'lb-launch: {who} started the run after {time.monotonic() - self.t0:.1f} s; '
+              f'tick 0 at {(start_ns - self.node.get_clock().now().nanoseconds) / 1e9:+.1f} s',
+              flush=True)
         return start_ns, ticks
 
     def supervise(self, start_ns: int, ticks: int, kills: list[tuple[float, str]]) -> None:
@@ -357,8 +317,10 @@ class _Launch:
         return 130 if self.interrupted else (1 if self.failed else 0)
 
 
-def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs) -> tuple[int, int]:
-    """A secondary host: the primary's RunControl (its start time in ns, its ticks)."""
+def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs,
+                    logs: Path) -> tuple[int, int]:
+    """The run's RunControl (its start time in ns, its ticks); LaunchError when a child
+    exits first (with the last line of its log) or none comes."""
     from lb_consensus.nodes import topics
     from lb_consensus.nodes.common import stamp_to_ns
 
@@ -368,15 +330,24 @@ def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs) -> tupl
     try:
         while not got:
             if time.monotonic() > deadline:
-                raise LaunchError(f'no RunControl from the primary within {timeout + 60:.0f} s')
+                raise LaunchError(f'no RunControl within {timeout + 60:.0f} s')
             failed = [k for k, p in procs.items() if p.poll() is not None and p.returncode != 0]
             if failed:
                 raise LaunchError(f'{failed[0]} exited with code {procs[failed[0]].returncode} '
-                                  'before the start; see its log')
+                                  f'before the start: {_last_line(logs / (failed[0] + ".log"))}')
             executor.spin_once(timeout_sec=0.1)
     finally:
         node.destroy_subscription(sub)
     return stamp_to_ns(got[0].start_time), int(got[0].ticks)
+
+
+def _last_line(log: Path) -> str:
+    """The last non-empty line of a child's log (what it said before it left)."""
+    try:
+        lines = [s for s in log.read_text(errors='replace').splitlines() if s.strip()]
+    except OSError:
+        lines = []
+    return lines[-1].strip() if lines else f'see {log}'
 
 
 def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int]) -> None:

@@ -2,7 +2,8 @@
 
 Usage: ``agent_host --agents 0,1,2 [--executor single|events] --ros-args -p scenario:=F ...``
 (``--agents 0-63`` is a range). Every ``-p`` after ``--ros-args`` applies to all the agents;
-each gets its own ``agent_id`` and node name ``load_agent_<id>``. Runs until every agent has
+each gets its own ``agent_id`` and node name ``load_agent_<id>`` (``<NAME>_<id>`` with
+``-r __node:=NAME``). Runs until every agent has
 done its ticks, then prints one JSON summary line per agent when ``summary`` is set.
 
 What the agents share runs once per process: one timer (at half a tick) drives every
@@ -85,6 +86,22 @@ class _Host(Node):
             agent.on_timer()
 
 
+def _node_name_remap(ros_args: list[str]) -> tuple[list[str], str]:
+    """The ROS arguments without a ``-r __node:=NAME`` (which would give every agent of the
+    process the same name), and the base of the agents' names: NAME, else load_agent."""
+    out, base, k = [], 'load_agent', 0
+    while k < len(ros_args):
+        arg = ros_args[k]
+        if arg in ('-r', '--remap') and k + 1 < len(ros_args) and \
+                ros_args[k + 1].startswith('__node:='):
+            base = ros_args[k + 1].split(':=', 1)[1]
+            k += 2
+            continue
+        out.append(arg)
+        k += 1
+    return out, base
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
     ros_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
@@ -93,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--agents', type=parse_agents, required=True)
     parser.add_argument('--executor', choices=('single', 'events'), default='single')
     args = parser.parse_args(ours)
+    ros_args, base = _node_name_remap(ros_args)
     rclpy.init(args=[argv[0], *ros_args])
     nodes: list[LoadAgent] = []
     try:
@@ -102,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             executor = SingleThreadedExecutor()
         for i in args.agents:
-            node = LoadAgent(shared=True, node_name=f'load_agent_{i}',
+            node = LoadAgent(shared=True, node_name=f'{base}_{i}',
                              parameter_overrides=[Parameter('agent_id', value=i)],
                              start_parameter_services=False, enable_rosout=False)
             nodes.append(node)

@@ -8,7 +8,8 @@ pending chunk goes to the file and metadata.yaml is refreshed, so a SIGKILL lose
 arrived since the last flush; ``lb_consensus.bags.reindex`` makes such a bag readable.
 
 Parameters (read once, at start-up): bag (output directory, must not exist), topics_prefix
-(default '/lb/'), discovery_period (s, > 0, default 0.5), flush_period (s, > 0, default 1.0),
+(default 'lb/': <namespace>/lb/), discovery_period (s, > 0, default 0.5), flush_period
+(s, > 0, default 1.0),
 stop_after_run (bool, default true: once the run that lb/control announced is over, it keeps
 recording until nothing has arrived for ``quiet_period`` s (default 1.0), at most
 ``DRAIN_MAX_S`` more, then closes the bag and exits by itself; so a recorder that fell behind
@@ -36,6 +37,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.bags import BagError, BagWriter, INTERFACE_PACKAGE, make_qos
+from lb_consensus.nodes import topics
 from lb_consensus.nodes.common import ParameterError, run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
 
@@ -85,8 +87,9 @@ class BagRecorder(Node):
         super().__init__(**kwargs)
         bag = self.declare_parameter('bag', '', ParameterDescriptor(
             description='output bag directory (must not exist yet)')).value
-        prefix = self.declare_parameter('topics_prefix', '/lb/', ParameterDescriptor(
-            description='record the topics whose name starts with this')).value
+        prefix = self.declare_parameter('topics_prefix', topics.PREFIX, ParameterDescriptor(
+            description='record the topics whose name starts with this (a relative name is '
+            "in the node's namespace: lb/ records <namespace>/lb/)")).value
         self.discovery_period = self._period_param(
             'discovery_period', 0.5, 'seconds between two looks at the ROS graph')
         self.flush_period = self._period_param(
@@ -102,7 +105,7 @@ class BagRecorder(Node):
         if not isinstance(prefix, str) or not prefix.strip('/'):
             raise ParameterError(f'parameter topics_prefix: {prefix!r} is not a topic prefix '
                                  'such as /lb/')
-        self.topics_prefix = '/' + prefix.lstrip('/')
+        self.topics_prefix = self.resolve_topic_name(prefix.rstrip('/')) + '/'
         try:
             self.writer = BagWriter(bag).open()
         except BagError as err:
@@ -119,7 +122,6 @@ class BagRecorder(Node):
         self._last_message_ns = time.monotonic_ns()
         if stop_after_run:
             from lb_consensus_msgs.msg import RunControl
-            from lb_consensus.nodes import topics
             self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
                                      RUN_CONTROL_QOS)
 

@@ -7,27 +7,48 @@ launch file would): the executables, one command line per process.
 from __future__ import annotations
 
 from pathlib import Path
+import os
 import shutil
 import sys
+from typing import NamedTuple
 
 from lb_consensus.core.scenario import Scenario
 
-__all__ = ['LaunchError', 'Plan', 'executable', 'parse_agents', 'plan', 'shown']
+__all__ = ['LaunchError', 'Plan', 'Start', 'executable', 'parse_agents', 'plan', 'shown']
 
 
 class LaunchError(RuntimeError):
     """The run could not be started (one line for the user)."""
 
 
+def _installed(name: str) -> Path | None:
+    """``<prefix>/lib/lb_consensus/<name>`` of the lb_consensus the ament index knows (a
+    sourced colcon install space: what ``ros2 run lb_consensus <name>`` starts)."""
+    try:
+        from ament_index_python.packages import get_package_prefix, PackageNotFoundError
+    except ImportError:
+        return None
+    try:
+        found = Path(get_package_prefix('lb_consensus')) / 'lib' / 'lb_consensus' / name
+    except (PackageNotFoundError, ValueError, OSError):  # OSError: AMENT_PREFIX_PATH unset
+        return None
+    return found if os.access(found, os.X_OK) else None
+
+
 def executable(name: str) -> str:
-    """The venv's console script ``name`` (next to this interpreter), else one on PATH."""
+    """The executable ``name``: from the ament index (a colcon install space, as ``ros2 run``
+    finds it), else the venv's console script next to this interpreter, else one on PATH."""
+    installed = _installed(name)
+    if installed is not None:
+        return str(installed)
     here = Path(sys.executable).parent / name
     if here.exists():
         return str(here)
     found = shutil.which(name)
     if found is None:
-        raise LaunchError(f'executable {name!r} not found next to {sys.executable}; '
-                          'run `make setup`')
+        raise LaunchError(f'executable {name!r} not found in the ament index, next to '
+                          f'{sys.executable} or on PATH; run `make setup` (or source '
+                          'install/setup.bash)')
     return found
 
 
@@ -64,12 +85,28 @@ def _ranges(ids: list[int]) -> list[tuple[int, int]]:
     return out
 
 
+class Start(NamedTuple):
+    """How the run starts: the run coordinator's parameters (see nodes/run_coordinator.py)."""
+
+    ticks: int = 0  # 0: the scenario's
+    discovery_timeout: float = 0.0  # 0: 20 + n / 20
+    topology_managers: int = 1  # one per host
+    readers_elsewhere: int = 0  # lb/control readers not started by this plan (a launcher's)
+
+
 def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None,
          bag: Path | None, tick_period: float, redistribution: bool = True,
          journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0),
-         agents: list[int] | None = None, job_source: bool = True) -> Plan:
-    """The command lines for every process of the run (of this host: ``agents``)."""
+         agents: list[int] | None = None, job_source: bool = True,
+         start: Start | None = Start(), namespace: str = '') -> Plan:
+    """The command lines for every process of the run (of this host: ``agents``).
+
+    ``start``: add the run coordinator that starts the run once all are discovered (None on
+    a host that waits for another host's); ``namespace``: the whole run under it.
+    """
     common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
+    if namespace:
+        common = ['-r', f'__ns:={namespace}'] + common
     agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
     if journal is not None:
         agent += ['-p', f'journal_dir:={journal}']
@@ -98,8 +135,32 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
         source = common + (['-p', f'journal_dir:={journal}'] if journal is not None else [])
         p.add('job_source', [executable('job_source'), '--ros-args', *source])
     if bag is not None:
-        p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', '-p', f'bag:={bag}'])
+        recorder = ['-r', f'__ns:={namespace}'] if namespace else []
+        p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', *recorder,
+                               '-p', f'bag:={bag}'])
+    if start is not None:
+        p.add('run_coordinator', _coordinator(p, common, start, mode=mode,
+                                              tick_period=tick_period, recorder=bag is not None))
     return p
+
+
+def _coordinator(p: Plan, common: list[str], start: Start, *, mode: str | None,
+                 tick_period: float, recorder: bool) -> list[str]:
+    """The run coordinator's command: it waits for every lb/control reader of the plan (one
+    per agent process, the topology manager, the job source, the recorder) and the others."""
+    readers = len(p.commands) + start.readers_elsewhere
+    cmd = [executable('run_coordinator'), '--ros-args', *common,
+           '-p', f'tick_period:={tick_period!r}', '-p', f'control_readers:={readers}',
+           '-p', f'topology_managers:={start.topology_managers}']
+    if start.ticks:
+        cmd += ['-p', f'ticks:={start.ticks}']
+    if mode:
+        cmd += ['-p', f'mode:={mode}']
+    if recorder:
+        cmd += ['-p', 'recorder:=true']
+    if start.discovery_timeout:
+        cmd += ['-p', f'discovery_timeout:={start.discovery_timeout!r}']
+    return cmd
 
 
 def shown(cmd: list[str]) -> str:
