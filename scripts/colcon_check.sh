@@ -51,7 +51,7 @@ done
 demo=$(cat <<'EOF'
 set -euo pipefail
 export AMENT_PREFIX_PATH="$LB_VENV"            # what sourcing /opt/ros/jazzy would set
-. install/setup.bash
+set +u; . install/setup.bash; set -u     # (colcon's scripts read unset variables)
 lib=install/lb_consensus/lib/lb_consensus
 python3=$(head -n 1 "$lib/lb-launch" | cut -c3-)
 "$python3" - <<'PY'
