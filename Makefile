@@ -9,6 +9,9 @@ ifndef ROS_DOMAIN_ID
 ROS_DOMAIN_ID := $(shell echo $$(( ($$$$ % 90) + 10 )))
 endif
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+# Every message field type-checked when set (rosidl): a wrong type fails in a test, not as
+# an assert() in a debug build of the messages (colcon's default) or garbage in a release one.
+export ROS_PYTHON_CHECK_FIELDS ?= 1
 PYTEST_ARGS ?=
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg) \

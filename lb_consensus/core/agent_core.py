@@ -353,7 +353,7 @@ class AgentCore:
 
     @property
     def pending_work(self) -> float:
-        return sum(p.work for p in self._pending.values())
+        return float(sum(p.work for p in self._pending.values()))
 
     @property
     def pending_count(self) -> int:
