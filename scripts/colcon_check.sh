@@ -80,10 +80,11 @@ PY
 "$lib/lb-analyze" demo/bag --out demo/analysis --json > demo/analysis.json
 "$python3" - demo/analysis.json <<'PY'
 import json, sys
-led = json.load(open(sys.argv[1]))['ledger']
+led = json.load(open(sys.argv[1]))['ledger']  # docs/results.md: JobLedger
+s, c = led['status'], led['counts']
 print(f"colcon-check: lb-analyze: ledger {'balanced' if led['balanced'] else 'NOT balanced'} "
-      f"({led['jobs']} jobs: {led['completed']} completed, {led['queued']} queued, "
-      f"{led['lost']} lost, {led['duplicated']} duplicated)")
+      f"({s['arrived']} jobs: {s['completed']} completed, {s['queued']} queued, "
+      f"{s['in_flight']} in flight; {c['lost']} lost, {c['double_completion']} doubled)")
 sys.exit(0 if led['balanced'] else 1)
 PY
 EOF
