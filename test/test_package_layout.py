@@ -33,6 +33,43 @@ def test_package_xml_is_format3_ament_python():
     assert (REPO / 'resource' / 'lb_consensus').is_file()
 
 
+# import name -> its rosdep key (package.xml); None: optional, imported only when present
+ROSDEP_KEYS = {
+    'rclpy': 'rclpy', 'std_msgs': 'std_msgs', 'builtin_interfaces': 'builtin_interfaces',
+    'rcl_interfaces': 'rcl_interfaces', 'lb_consensus_msgs': 'lb_consensus_msgs',
+    'ament_index_python': 'ament_index_python', 'launch': 'launch',
+    'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
+    'ruamel': 'python3-ruamel.yaml', 'matplotlib': 'python3-matplotlib',
+    'rosbags': 'python3-rosbags-pip',
+    'lz4': None, 'backports': None, 'compression': None,  # zstd / lz4 chunks, if installed
+}
+
+
+def test_package_xml_declares_every_import():
+    """Each third-party module the package (and its launch file) imports has its rosdep key
+    in package.xml, so rosdep install brings everything a run needs."""
+    import ast
+
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(REPO / 'package.xml'))
+    declared = {d.name for d in pkg.exec_depends + pkg.build_depends}
+    imported: set[str] = set()
+    for path in [*(REPO / 'lb_consensus').rglob('*.py'), REPO / 'launch' / 'lb.launch.py']:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                imported.add(node.module.split('.')[0])
+    third_party = imported - set(sys.stdlib_module_names) - {'lb_consensus'}
+    assert third_party <= set(ROSDEP_KEYS), f'add a rosdep key: {third_party - set(ROSDEP_KEYS)}'
+    missing = {m: k for m, k in ROSDEP_KEYS.items() if k and m in third_party and
+               k not in declared}
+    assert not missing, f'package.xml lacks {missing}'
+    tests = {d.name for d in pkg.test_depends}
+    assert {'python3-pytest', 'python3-hypothesis', 'python3-pytest-timeout'} <= tests
+
+
 def test_interface_package_is_a_rosidl_interface_package():
     from catkin_pkg.package import parse_package
 

@@ -62,3 +62,83 @@ def test_launch_refuses_bad_input_in_one_line(ros_env, tmp_path):
         assert proc.returncode == 2, proc.stderr
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and expect in lines[0] and 'Traceback' not in proc.stderr
+
+
+def test_two_namespaced_runs_side_by_side_do_not_hear_each_other(ros_env, tmp_path):
+    """One domain, two runs (/run_a with redistribution, /run_b without): each bag holds only
+    its own namespace's topics, and each analyses with a balanced job ledger."""
+    from lb_consensus import analysis, bags
+
+    config = str(REPO / 'config' / 'six_node.yaml')
+    runs = {'run_a': [], 'run_b': ['--no-redistribution']}
+    procs = {ns: subprocess.Popen([str(VENV_BIN / 'lb-launch'), config, '--mode', 'jobs',
+                                   '--duration', '3', '--namespace', ns,
+                                   '--bag', str(tmp_path / ns), *extra],
+                                  env=ros_env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
+             for ns, extra in runs.items()}
+    outs = {ns: p.communicate(timeout=170)[0] for ns, p in procs.items()}
+    for ns, p in procs.items():
+        assert p.returncode == 0, outs[ns][-3000:]
+        assert f'namespace /{ns}' in outs[ns]
+    moved = {}
+    for ns in runs:
+        topics = bags.bag_info(tmp_path / ns).topics
+        assert topics and all(t.startswith(f'/{ns}/lb/') for t in topics), sorted(topics)[:5]
+        moved[ns] = sum(i.count for t, i in topics.items() if t.endswith('/transfer'))
+        led = analysis.ledger(analysis.load_run(tmp_path / ns))
+        assert led['kind'] == 'jobs' and led['balanced'], (ns, led['problems'][:3])
+    # had the runs heard each other, run_b's agents would have answered run_a's pulls
+    assert moved['run_a'] > 0 and moved['run_b'] == 0, moved
+
+
+def test_a_bad_namespace_is_one_line(ros_env):
+    proc = subprocess.run([str(VENV_BIN / 'lb-launch'), str(REPO / 'config' / 'six_node.yaml'),
+                           '--namespace', 'bad ns'], env=ros_env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and "--namespace: 'bad ns'" in proc.stderr, proc.stderr
+    assert 'Traceback' not in proc.stderr
+
+
+def test_the_nodes_alone_are_a_complete_run(ros_env, tmp_path):
+    """What `ros2 run` of each node does, without lb-launch: the plan's command lines as
+    plain processes; the run coordinator starts the run, the recorder closes its bag."""
+    from lb_consensus import analysis, bags
+    from lb_consensus.core.scenario import load_scenario
+    from lb_consensus.nodes.launch_plan import plan, Start
+
+    config = REPO / 'config' / 'six_node.yaml'
+    bag = tmp_path / 'bag'
+    commands = plan(load_scenario(config), config, per_process=1, mode='jobs', bag=bag,
+                    tick_period=0.1, start=Start(ticks=30)).commands
+    procs = {name: subprocess.Popen(cmd, env=ros_env, stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, text=True)
+             for name, cmd in commands.items()}
+    try:
+        outs = {name: p.communicate(timeout=150)[0] for name, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    for name, p in procs.items():
+        assert p.returncode == 0, f'{name}: {p.returncode}\n{outs[name][-2000:]}'
+    assert '"started": true' in outs['run_coordinator'], outs['run_coordinator'][-1000:]
+    data = bags.read_bag(bag)
+    assert len(data['/lb/control']) == 1
+    for i in range(6):
+        assert sorted(m.msg.tick for m in data[f'/lb/agent_{i}/load']) == list(range(30))
+    led = analysis.ledger(analysis.load_run(bag))
+    assert led['kind'] == 'jobs' and led['balanced'], led['problems'][:3]
+
+
+def test_a_coordinator_that_discovers_no_one_says_what_is_missing(ros_env):
+    from lb_consensus.nodes.launch_plan import executable
+
+    proc = subprocess.run([executable('run_coordinator'), '--ros-args', '-p',
+                           f'scenario:={REPO / "config" / "six_node.yaml"}', '-p',
+                           'discovery_timeout:=2.0'], env=ros_env, capture_output=True,
+                          text=True, timeout=90)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert 'run_coordinator: discovery did not complete within 2 s (0 of 8 nodes read ' \
+        'lb/control)' in proc.stderr, proc.stderr
