@@ -26,7 +26,7 @@ help:
 	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
 	@echo 'make test-stress   the tests (STRESS_TESTS=...) STRESS_N times with every core busy'
 	@echo 'make demo          set up, run six agents over DDS with a bag, analyse it (runs/demo/)'
-	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
+	@echo 'make colcon-check  a plain clone built with colcon; the demo run from its install space'
 	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
 	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
 	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'

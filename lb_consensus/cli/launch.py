@@ -12,9 +12,11 @@ after tick 0 (a crash on purpose); ``--fault-drop`` / ``--fault-duplicate`` make
 lose or double incoming transfers, requests and acknowledgements. Several hosts: each runs
 one launcher with its share of the agents (``--agents``) and its own topology manager (they
 all draw the same links from the seed); the primary also runs the job source and starts the
-run, the others (``--secondary``) wait for its RunControl. It waits until every agent hears
-its neighbours and the recorder hears everyone, then publishes the RunControl that fixes
-tick 0 half a second ahead: every node ticks at start + t * period on its own clock. When
+run, the others (``--secondary``) wait for its RunControl. The ``run_coordinator`` it starts
+(nodes/run_coordinator.py) waits until every agent hears its neighbours and the recorder
+hears everyone, then publishes the RunControl that fixes tick 0 half a second ahead: every
+node ticks at start + t * period on its own clock. ``--namespace NS`` puts the whole run
+under NS. When
 the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C) it stops the rest,
 closes the bag, prints where it is and a table of the agents, and exits non-zero if any child
 failed. Output (child logs, the agents' summaries) goes next to the
