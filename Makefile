@@ -9,6 +9,9 @@ ifndef ROS_DOMAIN_ID
 ROS_DOMAIN_ID := $(shell echo $$(( ($$$$ % 90) + 10 )))
 endif
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+# Every message field type-checked when set (rosidl): a wrong type fails in a test, not as
+# an assert() in a debug build of the messages (colcon's default) or garbage in a release one.
+export ROS_PYTHON_CHECK_FIELDS ?= 1
 PYTEST_ARGS ?=
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg) \
@@ -23,7 +26,7 @@ help:
 	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
 	@echo 'make test-stress   the tests (STRESS_TESTS=...) STRESS_N times with every core busy'
 	@echo 'make demo          set up, run six agents over DDS with a bag, analyse it (runs/demo/)'
-	@echo 'make colcon-check  build msg_defs and this package with colcon in a scratch workspace'
+	@echo 'make colcon-check  a plain clone built with colcon; the demo run from its install space'
 	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
 	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
 	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'
