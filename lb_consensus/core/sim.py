@@ -384,16 +384,20 @@ class _Network:
 
         ``hist[k]`` holds q(t - k) (flat over replicas); noise is on the queues.
         """
-        if g.delay is None:
-            q = hist[0][g.src]
-        else:
-            index = np.multiply(g.delay, self.N, dtype=np.int64)
-            index += g.src
-            q = hist.reshape(-1)[index]
+        q = self._delayed(hist, g.delay, g.src)
         if np.ndim(g.noise) or g.noise != 0.0:
             q += g.noise
         q *= g.invp_src
         return q, x_own[g.dst]
+
+    def _delayed(self, hist: np.ndarray, delay: np.ndarray | None, src: np.ndarray
+                 ) -> np.ndarray:
+        """q_src(t - delay) per link (a new array): ``hist[k]`` holds q(t - k), flat."""
+        if delay is None:
+            return hist[0][src]
+        index = np.multiply(delay, self.N, dtype=np.int64)
+        index += src
+        return hist.reshape(-1)[index]
 
     def control(self, draws: _Draws, hist: np.ndarray, x: np.ndarray,
                 alpha: float) -> np.ndarray:
@@ -437,12 +441,7 @@ class _Network:
         """
         noisy = draws.noise_agent is not None
         # fixed links
-        if draws.delay_fixed is None:
-            qf = hist[0][self.src_fixed]
-        else:
-            index = np.multiply(draws.delay_fixed, self.N, dtype=np.int64)
-            index += self.src_fixed
-            qf = hist.reshape(-1)[index]
+        qf = self._delayed(hist, draws.delay_fixed, self.src_fixed)
         open_f = draws.open_fixed
         s2: np.ndarray | None = None  # S2 (only with noise)
         if open_f is None:
@@ -496,12 +495,7 @@ class _Network:
             pdst = psrc.reshape(2, M)[::-1].reshape(-1)
             bw = protocol.edge_weights(self.rule, psrc, pdst)
             cw = bw / psrc
-        if delay is None:
-            qx = hist[0][src2]
-        else:
-            index = np.multiply(delay, N, dtype=np.int64)
-            index += src2
-            qx = hist.reshape(-1)[index]
+        qx = self._delayed(hist, delay, src2)
         qx *= cw
         total += np.bincount(dst2, weights=qx, minlength=N)
         s1 += np.bincount(dst2, weights=bw, minlength=N)
