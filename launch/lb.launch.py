@@ -31,10 +31,9 @@ def commands(scenario: str, namespace: str = '', mode: str = '', bag: str = '',
     if not scenario:
         raise ValueError('launch argument scenario: missing; give scenario:=CONFIG')
     config = Path(scenario).resolve()
-    ns = '/' + namespace.strip('/') if namespace.strip('/') else ''
     return plan(load_scenario(config), config, per_process=1, mode=mode or None,
                 bag=Path(bag).resolve() if bag else None, tick_period=float(tick_period),
-                start=Start(), namespace=ns).commands
+                start=Start(), run_namespace=namespace).commands
 
 
 def generate_launch_description():

@@ -38,8 +38,8 @@ from typing import Any
 
 from lb_consensus.core.scenario import load_scenario, Scenario
 from lb_consensus.cli.errors import command, Parser
-from lb_consensus.nodes.launch_plan import LaunchError, parse_agents, Plan, plan, shown, \
-    Start
+from lb_consensus.nodes.launch_plan import LaunchError, namespace, parse_agents, Plan, plan, \
+    shown, Start
 
 __all__ = ['main']
 
@@ -140,27 +140,11 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
     if (args.secondary or args.hosts > 1) and not args.agents:
         raise LaunchError('--secondary and --hosts need --agents (this host\'s share)')
     share = parse_agents(args.agents, scenario.n) if args.agents else None
-    args.namespace = _namespace(args.namespace)
+    args.namespace = namespace(args.namespace)
     ticks = scenario.ticks
     if args.duration is not None:
         ticks = max(1, int(args.duration / args.tick_period))
     return scenario, ticks, share
-
-
-def _namespace(text: str) -> str:
-    """'' or an absolute ROS namespace ('run_a' -> '/run_a'); LaunchError if not valid."""
-    if not text:
-        return ''
-    from rclpy.exceptions import InvalidNamespaceException
-    from rclpy.validate_namespace import validate_namespace
-
-    ns = '/' + text.strip('/') if text != '/' else ''
-    try:
-        validate_namespace(ns or '/')
-    except InvalidNamespaceException as err:
-        raise LaunchError(f'--namespace: {text!r} is not a ROS namespace: '
-                          f'{str(err).splitlines()[0]}') from None
-    return ns
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -175,7 +159,7 @@ def _run(args: argparse.Namespace) -> int:
              mode=args.mode, bag=bag, tick_period=args.tick_period,
              redistribution=not args.no_redistribution, journal=journal,
              faults=(args.fault_drop, args.fault_duplicate), agents=share,
-             job_source=not args.secondary, namespace=args.namespace,
+             job_source=not args.secondary, run_namespace=args.namespace,
              start=None if args.secondary else Start(
                  ticks=ticks, discovery_timeout=args.discovery_timeout or 0.0,
                  topology_managers=args.hosts,

@@ -16,8 +16,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rcl_interfaces.msg import ParameterDescriptor
 
-__all__ = ['ParameterError', 'declare', 'declare_scenario', 'stamp_to_ns', 'ns_to_stamp',
-           'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
+from lb_consensus.core.scenario import Mode, MODES
+
+__all__ = ['ParameterError', 'declare', 'declare_scenario', 'mode_parameter', 'stamp_to_ns',
+           'ns_to_stamp', 'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
 
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long the reliable readers get to acknowledge the rest
 WATCHDOG_S = FLUSH_TIMEOUT_S + 5.0  # at exit, how long shutting down may take in all
@@ -63,6 +65,16 @@ def declare(node: Node, name: str, default, text: str, kind: type, *,
     if kind in (str, bool) and not isinstance(value, kind):
         raise ParameterError(f'parameter {name}: {value!r} is not a {kind.__name__}')
     return value
+
+
+def mode_parameter(value: str) -> Mode | None:
+    """The mode parameter: '' (None: the scenario's) or one of the modes (else ParameterError)."""
+    for mode in MODES:
+        if value == mode:
+            return mode
+    if value:
+        raise ParameterError(f"parameter mode: {value!r} is not one of '', paper, jobs")
+    return None
 
 
 def declare_scenario(node: Node, *, required: bool = True):

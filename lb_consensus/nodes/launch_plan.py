@@ -14,7 +14,8 @@ from typing import NamedTuple
 
 from lb_consensus.core.scenario import Scenario
 
-__all__ = ['LaunchError', 'Plan', 'Start', 'executable', 'parse_agents', 'plan', 'shown']
+__all__ = ['LaunchError', 'Plan', 'Start', 'executable', 'namespace', 'parse_agents', 'plan',
+           'shown']
 
 
 class LaunchError(RuntimeError):
@@ -75,6 +76,22 @@ def parse_agents(text: str, n: int) -> list[int]:
     return sorted(ids)
 
 
+def namespace(text: str) -> str:
+    """'' or an absolute ROS namespace ('run_a' -> '/run_a'); LaunchError if not valid."""
+    if not text.strip('/'):
+        return ''
+    from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
+
+    ns = '/' + text.strip('/')
+    try:
+        validate_namespace(ns)
+    except InvalidNamespaceException as err:
+        raise LaunchError(f'--namespace: {text!r} is not a ROS namespace: '
+                          f'{str(err).splitlines()[0]}') from None
+    return ns
+
+
 def _ranges(ids: list[int]) -> list[tuple[int, int]]:
     out: list[tuple[int, int]] = []
     for i in ids:
@@ -98,15 +115,17 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          bag: Path | None, tick_period: float, redistribution: bool = True,
          journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0),
          agents: list[int] | None = None, job_source: bool = True,
-         start: Start | None = Start(), namespace: str = '') -> Plan:
+         start: Start | None = Start(), run_namespace: str = '') -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
-    a host that waits for another host's); ``namespace``: the whole run under it.
+    a host that waits for another host's); ``run_namespace``: the whole run under it
+    ('run_a' or '/run_a'; LaunchError if it is not a ROS namespace).
     """
+    ns = namespace(run_namespace)
     common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
-    if namespace:
-        common = ['-r', f'__ns:={namespace}'] + common
+    if ns:
+        common = ['-r', f'__ns:={ns}'] + common
     agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
     if journal is not None:
         agent += ['-p', f'journal_dir:={journal}']
@@ -135,7 +154,7 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
         source = common + (['-p', f'journal_dir:={journal}'] if journal is not None else [])
         p.add('job_source', [executable('job_source'), '--ros-args', *source])
     if bag is not None:
-        recorder = ['-r', f'__ns:={namespace}'] if namespace else []
+        recorder = ['-r', f'__ns:={ns}'] if ns else []
         p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', *recorder,
                                '-p', f'bag:={bag}'])
     if start is not None:

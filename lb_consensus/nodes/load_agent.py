@@ -38,11 +38,10 @@ from rcl_interfaces.msg import ParameterDescriptor
 from lb_consensus.core import workload
 from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
 from lb_consensus.core.journal import Journal, JournalError
-from lb_consensus.nodes.common import declare, ns_to_stamp, ParameterError, RunClock, \
-    run_node, stamp_to_ns
+from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
+    RunClock, run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
-from lb_consensus.core.scenario import (load_scenario, Mode, MODES, parse_scenario, Scenario,
-                                        ScenarioError)
+from lb_consensus.core.scenario import load_scenario, Mode, parse_scenario, Scenario, ScenarioError
 from lb_consensus.nodes import topics
 
 __all__ = ['LoadAgent', 'ParameterError', 'main', 'jobs_from_msg', 'jobs_to_msg']
@@ -69,15 +68,6 @@ def initial_records(scenario: Scenario, agent_id: int) -> list[JobRecord]:
 LATENCY_SAMPLES = 2000  # newest stamp-to-receipt latencies kept per link
 
 
-
-def _mode(value: str) -> Mode | None:
-    """The mode parameter: '' (None: the scenario's) or one of the modes."""
-    for mode in MODES:
-        if value == mode:
-            return mode
-    if value:
-        raise ParameterError(f"parameter mode: {value!r} is not one of '', paper, jobs")
-    return None
 
 class LoadAgent(Node):
     """One agent: publishes its load, hears its neighbours, runs the core's step per tick."""
@@ -114,7 +104,7 @@ class LoadAgent(Node):
         path = self._param('scenario', '', 'scenario YAML file (empty: the parameters below)',
                            str)
         raw_mode = self._param('mode', '', "'' (the scenario's), 'paper' or 'jobs'", str)
-        mode = _mode(raw_mode)
+        mode = mode_parameter(raw_mode)
         self.tick_period = self._param('tick_period', 0.1, 'seconds per tick', float,
                                        positive=True)
         self.max_ticks = self._param('ticks', 0, 'ticks to run, 0 = until stopped', int,

@@ -28,7 +28,7 @@ from rclpy.node import Node
 
 from lb_consensus.core.scenario import Scenario
 from lb_consensus.nodes import topics
-from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, ParameterError, \
+from lb_consensus.nodes.common import declare, declare_scenario, mode_parameter, ns_to_stamp, \
     run_node
 from lb_consensus.nodes.qos import RUN_CONTROL_QOS
 
@@ -75,10 +75,8 @@ class RunCoordinator(Node):
                              minimum=0) or self.scenario.ticks
         self.tick_period = declare(self, 'tick_period', 0.1, 'seconds per tick', float,
                                    positive=True)
-        self.mode = declare(self, 'mode', '', "'' (the scenario's), 'paper' or 'jobs'", str)
-        if self.mode not in ('', 'paper', 'jobs'):
-            raise ParameterError(f"parameter mode: {self.mode!r} is not one of '', paper, "
-                                 'jobs')
+        self.mode = mode_parameter(declare(self, 'mode', '', "'' (the scenario's), 'paper' or "
+                                           "'jobs'", str))
         self.recorder = declare(self, 'recorder', False,
                                 'wait until a bag_recorder hears every lb/ topic', bool)
         self.control_readers = declare(

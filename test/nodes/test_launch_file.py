@@ -43,7 +43,7 @@ def test_its_processes_are_lb_launchs_plan(tmp_path, namespace, bag):
     got = _module().commands(str(config), namespace=namespace, mode='jobs', bag=bag_dir)
     want = plan(load_scenario(config), config, per_process=1, mode='jobs',
                 bag=Path(bag_dir) if bag else None, tick_period=0.1, start=Start(),
-                namespace='/' + namespace if namespace else '').commands
+                run_namespace=namespace).commands
     assert got == want
     assert set(got) == {f'agent_{i}' for i in range(6)} | {
         'topology_manager', 'job_source', 'run_coordinator'} | ({'bag_recorder'} if bag else set())
