@@ -329,7 +329,7 @@ def _back_tick(present: np.ndarray, fault_at: int) -> int:
 
 def _ledger_counts(led: Mapping[str, Any]) -> dict[str, Any]:
     """The ledger's jobs by status, the lost and the duplicated ones (both must be 0)."""
-    st, c = led['status'], led['counts']
+    st, c, gaps = led['status'], led['counts'], led['missing']
     dup_arrivals = sum(1 for p in led['problems'] if 'arrived' in p and 'times' in p)
     return {
         'jobs_injected': st['arrived'], 'initial': st['initial'], 'new': st['new'],
@@ -337,6 +337,8 @@ def _ledger_counts(led: Mapping[str, Any]) -> dict[str, Any]:
         'lost': c['lost'] + c['wrong_agent'],
         'duplicated': c['double_completion'] + c['from_nowhere'] + dup_arrivals,
         'ledger_balanced': led['balanced'], 'bag_complete': led['bag_complete'],
+        'arrival_acks_inferred': led['arrival_acks_inferred'],
+        'messages_missing': gaps['missing_transfers'] + gaps['missing_batches'],
         'problems': led['problems'][:3]}
 
 

@@ -28,7 +28,12 @@ def _run(case: str, tmp_path, ros_env, **changes) -> dict:
     r = faults.run_case(case, tmp_path, config=CONFIG, env=ros_env, **{**SHORT, **changes})
     assert 'skipped' not in r, r
     assert r['lost'] == 0 and r['duplicated'] == 0, r['problems']
-    assert r['bag_complete'] and r['ledger_balanced'], r['problems']
+    assert r['ledger_balanced'], r['problems']
+    # complete but for this: an agent SIGKILLed without restart may die with the ArrivalAck
+    # of a batch it had applied (and journaled) still unsent; the ledger infers that ack from
+    # its queue (seen once with both cores busy). No transfer or batch may be missing.
+    dead_ack = case == 'kill_no_restart' and r['messages_missing'] == 0
+    assert r['bag_complete'] or dead_ack, (r['arrival_acks_inferred'], r['problems'])
     assert r['jobs_injected'] == r['completed'] + r['queued'] + r['in_flight']
     return r
 
