@@ -43,6 +43,8 @@ setup(
             'lb-paper = lb_consensus.cli.paper:main',
             'lb-bag = lb_consensus.cli.bag:main',
             'lb-analyze = lb_consensus.cli.analyze:main',
+            'lb-param = lb_consensus.cli.param:main',
+            'lb-top = lb_consensus.cli.top:main',
         ],
     },
 )

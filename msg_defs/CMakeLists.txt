@@ -18,6 +18,8 @@ set(msg_files
   "msg/LinkDelay.msg"
   "msg/RunControl.msg"
   "msg/TransferRequest.msg"
+  "msg/RunTuning.msg"
+  "msg/NodeParameters.msg"
 )
 
 rosidl_generate_interfaces(${PROJECT_NAME}

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['LOAD_QOS', 'CONTROL_QOS', 'RUN_CONTROL_QOS']
+__all__ = ['LOAD_QOS', 'CONTROL_QOS', 'RUN_CONTROL_QOS', 'TUNING_QOS', 'PARAMETERS_QOS',
+           'DIAGNOSTICS_QOS']
 
 # Loads are periodic state: the newest few matter. Reliable so that a recorder and an
 # analysis see every tick on a healthy link; a best-effort reader still matches. Transient
@@ -33,4 +34,30 @@ RUN_CONTROL_QOS = QoSProfile(
     depth=1,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+# Run-wide changes (RunTuning): every one of a run kept for late joiners (a restarted agent
+# applies them in order; it ignores the sequence numbers it has applied already).
+TUNING_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+# The parameters in effect (NodeParameters): the newest of each process, for the recorder.
+PARAMETERS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+# /diagnostics as diagnostic_updater publishes it (the default profile: reliable, volatile),
+# so rqt_robot_monitor, the diagnostic_aggregator and a plain subscriber all match.
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
 )

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 __all__ = [
-    'ARRIVAL_ACK_TOPIC', 'CONTROL_TOPIC', 'TOPOLOGY_TOPIC', 'PREFIX',
+    'ARRIVAL_ACK_TOPIC', 'CONTROL_TOPIC', 'DIAGNOSTICS_TOPIC', 'PARAMETERS_TOPIC', 'PREFIX',
+    'TOPOLOGY_TOPIC', 'TUNING_TOPIC',
     'load_topic', 'transfer_topic', 'transfer_ack_topic', 'request_topic', 'arrivals_topic',
     'completed_topic', 'delay_topic',
 ]
@@ -12,6 +13,11 @@ PREFIX = 'lb/'  # every topic of an lb_consensus system starts with it (the reco
 TOPOLOGY_TOPIC = 'lb/topology'
 CONTROL_TOPIC = 'lb/control'
 ARRIVAL_ACK_TOPIC = 'lb/arrival_ack'
+TUNING_TOPIC = 'lb/tuning'  # RunTuning: run-wide changes from a named tick (run_coordinator)
+PARAMETERS_TOPIC = 'lb/parameters'  # NodeParameters: the parameters in effect, per process
+# diagnostic_msgs/DiagnosticArray, one status per agent at 1 Hz: the absolute topic every
+# ROS 2 diagnostics tool reads (the run's namespace is in each status' name)
+DIAGNOSTICS_TOPIC = '/diagnostics'
 
 
 def load_topic(agent_id: int) -> str:
