@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 from typing import Any, NamedTuple
 
@@ -38,7 +38,7 @@ from lb_consensus.core.scenario import (Mode, NoiseKind, Scenario, ScenarioError
                                         WeightRule)
 
 __all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'OutTransfer',
-           'TickActions', 'MeasurementRefused']
+           'TickActions', 'MeasurementRefused', 'Tuning']
 
 
 class JobRecord(NamedTuple):
@@ -257,6 +257,17 @@ class OutTransfer:
     jobs: tuple[JobRecord, ...]
 
 
+class Tuning(NamedTuple):
+    """A run-wide change (RunTuning) from tick ``from_tick`` on; None: unchanged."""
+
+    sequence: int
+    from_tick: int
+    step_size: float | None = None
+    redistribution: bool | None = None
+    fault_drop: float | None = None
+    fault_duplicate: float | None = None
+
+
 @dataclass
 class TickActions:
     """What the node publishes after ``compute``."""
@@ -307,6 +318,12 @@ class AgentCore:
             'topology_missing', 'work_clipped', 'requests_capped'), 0)
         self._own_recent: deque[float] = deque(maxlen=cfg.max_delay + 2)
         self.work = dict.fromkeys(('arrived', 'completed', 'sent', 'received'), 0.0)
+        self._tunings: dict[int, Tuning] = {}  # sequence -> a change not yet applied
+        self.tunings_applied: list[int] = []  # sequences, in the order applied
+        self.tunings_late: list[int] = []  # applied after their from_tick (heard too late)
+        # the injected fault probabilities (the node applies them to what it receives)
+        self.faults = {'fault_drop': 0.0, 'fault_duplicate': 0.0}
+        self._computed = -1  # the last tick computed
 
     # -- durability: everything a restarted agent needs, as plain data ----------------------
 
@@ -322,6 +339,10 @@ class AgentCore:
                         self._applied.items()],
             'batches': sorted(self._batches), 'counters': dict(self.counters),
             'work': dict(self.work), 'rng': self.rng.bit_generator.state,
+            'tuning': {'applied': list(self.tunings_applied), 'late': list(self.tunings_late),
+                       'step_kind': self.cfg.step_kind, 'alpha': self.cfg.alpha,
+                       'redistribution': self.cfg.redistribution, 'faults': dict(self.faults),
+                       'waiting': [list(x) for x in self._tunings.values()]},
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
@@ -344,6 +365,14 @@ class AgentCore:
         self.counters.update(snap['counters'])
         self.work.update(snap['work'])
         self.rng.bit_generator.state = snap['rng']
+        tuned = snap.get('tuning')  # a journal written before run-wide tuning has none
+        if tuned:
+            self.cfg = replace(self.cfg, step_kind=tuned['step_kind'], alpha=tuned['alpha'],
+                               redistribution=tuned['redistribution'])
+            self.tunings_applied = [int(k) for k in tuned['applied']]
+            self.tunings_late = [int(k) for k in tuned['late']]
+            self.faults.update(tuned['faults'])
+            self._tunings = {int(x[0]): Tuning(*x) for x in tuned['waiting']}
 
     # -- what the agent holds ---------------------------------------------------------------
 
@@ -358,6 +387,16 @@ class AgentCore:
     @property
     def pending_count(self) -> int:
         return len(self._pending)
+
+    @property
+    def last_computed(self) -> int:
+        """The last tick whose step ran (-1: none yet)."""
+        return self._computed
+
+    @property
+    def max_attempts(self) -> int:
+        """The most retries of a transfer still waiting for its acknowledgement (0: none)."""
+        return max((p.attempt for p in self._pending.values()), default=0)
 
     def pending_jobs(self) -> list[int]:
         return [j.id for p in self._pending.values() for j in p.jobs]
@@ -504,8 +543,39 @@ class AgentCore:
         self.counters['measurements_stale'] += 1
         return None
 
+    def tune(self, change: Tuning) -> bool:
+        """Take a run-wide change, to apply from its tick on (once per sequence number);
+        False for one applied or waiting already (transient local brings them again)."""
+        if change.sequence in self._tunings or change.sequence in self.tunings_applied:
+            return False
+        if change.step_size is not None and not (math.isfinite(change.step_size) and
+                                                 change.step_size > 0):
+            raise ValueError(f'tuning {change.sequence}: step_size {change.step_size!r} is '
+                             'not a finite number > 0')
+        self._tunings[change.sequence] = change
+        return True
+
+    def _apply_tunings(self, t: int) -> None:
+        """The changes whose tick came, in the order of their sequence numbers."""
+        for seq in sorted(k for k, c in self._tunings.items() if c.from_tick <= t):
+            c = self._tunings.pop(seq)
+            if c.from_tick <= self._computed:
+                self.tunings_late.append(seq)  # heard after its tick: applied now
+            if c.step_size is not None:
+                self.cfg = replace(self.cfg, step_kind='constant', alpha=float(c.step_size))
+            if c.redistribution is not None:
+                self.cfg = replace(self.cfg, redistribution=bool(c.redistribution))
+            for key in ('fault_drop', 'fault_duplicate'):
+                value = getattr(c, key)
+                if value is not None:
+                    self.faults[key] = float(value)
+            self.tunings_applied.append(seq)
+
     def compute(self, t: int) -> TickActions:
         """Phase 2: the protocol step, transfers and requests, service; returns what to send."""
+        if self._tunings:
+            self._apply_tunings(t)
+        self._computed = t
         cfg = self.cfg
         out = TickActions(step_size=cfg.step_at(t))
         used: list[tuple[int, _Measurement]] = []

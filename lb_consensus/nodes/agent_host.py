@@ -8,8 +8,11 @@ done its ticks, then prints one JSON summary line per agent when ``summary`` is 
 
 What the agents share runs once per process: one timer (at half a tick) drives every
 agent's phases, and one subscription each to ``lb/topology`` (split by target once) and
-``lb/control`` is fanned out to them. The agents' nodes have no parameter services and no
-rosout publisher: discovery cost grows with the number of endpoints in the process.
+``lb/control`` and ``lb/tuning`` is fanned out to them; one /diagnostics writer publishes an
+array with every agent's status, one lb/parameters writer the parameters of all. The
+agents' nodes have no rosout publisher (their log lines go to the process's log) and, with
+``--parameter-services off``, no parameter services: discovery cost grows with the number of
+endpoints in the process (lb-launch turns them off above 64 agents).
 """
 
 from __future__ import annotations
@@ -23,14 +26,16 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
-from lb_consensus_msgs.msg import RunControl, TopologyUpdate
+from lb_consensus_msgs.msg import RunControl, RunTuning, TopologyUpdate
 import numpy as np
 from rclpy.node import Node
 
 from lb_consensus.nodes import topics
-from lb_consensus.nodes.common import ParameterError, shut_down
+from lb_consensus.nodes.common import ParameterError, ParameterRecord, shut_down
+from lb_consensus.nodes.diagnostics import DiagnosticsPublisher
 from lb_consensus.nodes.load_agent import LoadAgent
-from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
+from lb_consensus.nodes.tuning import describe_tuning, tuning_from_msg
+from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS, TUNING_QOS
 
 __all__ = ['main', 'parse_agents']
 
@@ -59,6 +64,11 @@ class _Host(Node):
                                  CONTROL_QOS)
         self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
                                  RUN_CONTROL_QOS)
+        self.create_subscription(RunTuning, topics.TUNING_TOPIC, self._on_tuning, TUNING_QOS)
+        first = agents[0]
+        self.diagnostics = DiagnosticsPublisher(self, agents, first.diag_period,
+                                                first.diag_window)
+        self.parameter_record = ParameterRecord(self, agents)
         self.timer = None
         if not agents[0].wait_for_start:
             self.timer = self.create_timer(agents[0]._poll_period(), self._on_timer)
@@ -68,6 +78,13 @@ class _Host(Node):
             agent.on_control(msg)
         if self.timer is None:
             self.timer = self.create_timer(self.agents[0]._poll_period(), self._on_timer)
+
+    def _on_tuning(self, msg: RunTuning) -> None:
+        new = [agent.on_tuning(msg) for agent in self.agents]
+        if any(new):
+            change = tuning_from_msg(msg)
+            self.get_logger().info(f'tuning {change.sequence} from tick {change.from_tick} for '
+                                   f'{sum(new)} agents: {describe_tuning(change)}')
 
     def _on_topology(self, msg: TopologyUpdate) -> None:
         src = np.asarray(msg.source_agents, dtype=np.int64)
@@ -109,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='agent_host', description=__doc__.splitlines()[0])
     parser.add_argument('--agents', type=parse_agents, required=True)
     parser.add_argument('--executor', choices=('single', 'events'), default='single')
+    parser.add_argument('--parameter-services', choices=('on', 'off'), default='on',
+                        help="each agent's parameter services (lb-param, ros2 param); off "
+                        'for large hosts: each adds six services to discover')
     args = parser.parse_args(ours)
     ros_args, base = _node_name_remap(ros_args)
     rclpy.init(args=[argv[0], *ros_args])
@@ -122,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         for i in args.agents:
             node = LoadAgent(shared=True, node_name=f'{base}_{i}',
                              parameter_overrides=[Parameter('agent_id', value=i)],
-                             start_parameter_services=False, enable_rosout=False)
+                             start_parameter_services=args.parameter_services == 'on',
+                             enable_rosout=False)
             nodes.append(node)
             executor.add_node(node)
         host = _Host(nodes)

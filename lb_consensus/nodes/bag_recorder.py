@@ -34,11 +34,11 @@ import time
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.bags import BagError, BagWriter, INTERFACE_PACKAGE, make_qos
 from lb_consensus.nodes import topics
-from lb_consensus.nodes.common import ParameterError, run_node, stamp_to_ns
+from lb_consensus.nodes.common import declare, ParameterError, ParameterRecord, run_node, \
+    stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
 
 __all__ = ['BagRecorder', 'ParameterError', 'RECORDED_PACKAGES', 'main']
@@ -85,24 +85,21 @@ class BagRecorder(Node):
     def __init__(self, **kwargs) -> None:
         kwargs.setdefault('node_name', 'bag_recorder')
         super().__init__(**kwargs)
-        bag = self.declare_parameter('bag', '', ParameterDescriptor(
-            description='output bag directory (must not exist yet)')).value
-        prefix = self.declare_parameter('topics_prefix', topics.PREFIX, ParameterDescriptor(
-            description='record the topics whose name starts with this (a relative name is '
-            "in the node's namespace: lb/ records <namespace>/lb/)")).value
-        self.discovery_period = self._period_param(
-            'discovery_period', 0.5, 'seconds between two looks at the ROS graph')
-        self.flush_period = self._period_param(
-            'flush_period', 1.0, 'seconds between two flushes of the bag to its file')
-        self.quiet_period = self._period_param(
-            'quiet_period', 1.0, 'after the run: seconds without a message before closing')
-        stop_after_run = self.declare_parameter('stop_after_run', True, ParameterDescriptor(
-            description='close the bag and exit once the announced run is over')).value
-        if not isinstance(stop_after_run, bool):
-            raise ParameterError(f'parameter stop_after_run: {stop_after_run!r} is not a bool')
-        if not isinstance(bag, str) or not bag:
+        bag = declare(self, 'bag', '', 'output bag directory (must not exist yet)', str)
+        prefix = declare(self, 'topics_prefix', topics.PREFIX, 'record the topics whose name '
+                         "starts with this (a relative name is in the node's namespace: lb/ "
+                         'records <namespace>/lb/)', str)
+        self.discovery_period = declare(self, 'discovery_period', 0.5, 'seconds between two '
+                                        'looks at the ROS graph', float, positive=True)
+        self.flush_period = declare(self, 'flush_period', 1.0, 'seconds between two flushes '
+                                    'of the bag to its file', float, positive=True)
+        self.quiet_period = declare(self, 'quiet_period', 1.0, 'after the run: seconds '
+                                    'without a message before closing', float, positive=True)
+        stop_after_run = declare(self, 'stop_after_run', True, 'close the bag and exit once '
+                                 'the announced run is over', bool)
+        if not bag:
             raise ParameterError('parameter bag: no output directory given (-p bag:=PATH)')
-        if not isinstance(prefix, str) or not prefix.strip('/'):
+        if not prefix.strip('/'):
             raise ParameterError(f'parameter topics_prefix: {prefix!r} is not a topic prefix '
                                  'such as /lb/')
         self.topics_prefix = self.resolve_topic_name(prefix.rstrip('/')) + '/'
@@ -114,7 +111,8 @@ class BagRecorder(Node):
 
         self.ignored: dict[str, str] = {}  # topic -> why it is not recorded
         self._closed = False
-        print(f'bag_recorder: recording {self.topics_prefix}* to {self.bag_path}', flush=True)
+        self.get_logger().info(f'recording {self.topics_prefix}* to {self.bag_path}')
+        self.parameter_record = ParameterRecord(self)
         self._discover()
         self._discovery_timer = self.create_timer(self.discovery_period, self._discover)
         self._flush_timer = self.create_timer(self.flush_period, self.flush)
@@ -139,15 +137,6 @@ class BagRecorder(Node):
         over = self.get_clock().now().nanoseconds - self.run_end_ns
         quiet = time.monotonic_ns() - self._last_message_ns
         return over > 0 and (quiet > self.quiet_period * 1e9 or over > DRAIN_MAX_S * 1e9)
-
-    def _period_param(self, name: str, default: float, text: str) -> float:
-        value = self.declare_parameter(
-            name, float(default),
-            ParameterDescriptor(description=text, dynamic_typing=True)).value
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                0 < float(value) < float('inf')):
-            raise ParameterError(f'parameter {name}: {value!r} is not a finite number > 0')
-        return float(value)
 
     # -- discovery --------------------------------------------------------------------------
 
@@ -256,10 +245,9 @@ class BagRecorder(Node):
         self._closed = True
         self.writer.close()
         counts = self.counts
-        print(f'bag_recorder: wrote {sum(counts.values())} messages on {len(counts)} topics '
-              f'to {self.bag_path}', flush=True)
-        for topic, n in sorted(counts.items()):
-            print(f'  {topic}: {n}', flush=True)
+        self.get_logger().info(
+            f'wrote {sum(counts.values())} messages on {len(counts)} topics to {self.bag_path}'
+            + ''.join(f'\n  {topic}: {n}' for topic, n in sorted(counts.items())))
         return counts
 
     def destroy_node(self) -> None:

@@ -8,18 +8,22 @@ import os
 import sys
 import threading
 import time
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, Callable, NamedTuple, Sequence, TypeVar
 
 from builtin_interfaces.msg import Time
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, \
+    SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.parameter import Parameter
 
 from lb_consensus.core.scenario import Mode, MODES
 
-__all__ = ['ParameterError', 'declare', 'declare_scenario', 'mode_parameter', 'stamp_to_ns',
-           'ns_to_stamp', 'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
+__all__ = ['ParameterError', 'ParameterRecord', 'SIM_TIME_REFUSED', 'declare',
+           'declare_scenario', 'mode_parameter', 'parameters_yaml', 'stamp_to_ns', 'ns_to_stamp',
+           'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
 
 FLUSH_TIMEOUT_S = 5.0  # at exit, how long the reliable readers get to acknowledge the rest
 WATCHDOG_S = FLUSH_TIMEOUT_S + 5.0  # at exit, how long shutting down may take in all
@@ -47,24 +51,158 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
-def declare(node: Node, name: str, default, text: str, kind: type, *,
-            minimum: int | None = None, positive: bool = False):
-    """Declare a parameter with a typed default and a description, read and check it once."""
-    value = node.declare_parameter(
-        name, default, ParameterDescriptor(description=text,
-                                           dynamic_typing=kind is float)).value
-    if kind is float:
+_INT_MAX = 2**63 - 1
+_SPECS = '_lb_parameter_specs'  # the node attribute: name -> _Spec of its lb parameters
+SIM_TIME_REFUSED = ('parameter use_sim_time: true is not supported: lb_consensus runs on '
+                    'wall time (tick t starts at the RunControl start_time + t * tick_period '
+                    'on every host); leave use_sim_time false')
+
+
+class _Spec(NamedTuple):
+    """What a parameter may hold: its type, range and whether it may change while running."""
+
+    kind: type
+    lo: float | None
+    hi: float | None
+    open_lo: bool  # > lo rather than >= lo
+    open_hi: bool  # < hi rather than <= hi
+    read_only: bool
+
+    def allowed(self) -> str:
+        if self.kind is bool:
+            return 'true or false'
+        if self.kind is str:
+            return 'a string'
+        what = 'a finite number' if self.kind is float else 'an integer'
+        parts = []
+        if self.lo is not None:
+            parts.append(f'{">" if self.open_lo else ">="} {self.lo:g}')
+        if self.hi is not None:
+            parts.append(f'{"<" if self.open_hi else "<="} {self.hi:g}')
+        return what + (' ' + ' and '.join(parts) if parts else '')
+
+    def check(self, name: str, value: Any) -> Any:
+        """The value as the node uses it; ParameterError naming the name, value and range."""
+        bad = ParameterError(f'parameter {name}: {value!r} is not {self.allowed()}')
+        if self.kind in (str, bool):
+            if not isinstance(value, self.kind):
+                raise bad
+            return value
         if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                not math.isfinite(value) or (value <= 0 if positive else value < 0):
-            rng = '> 0' if positive else '>= 0'
-            raise ParameterError(f'parameter {name}: {value!r} is not a finite number {rng}')
-        return float(value)
-    if kind is int and (isinstance(value, bool) or not isinstance(value, int) or
-                        (minimum is not None and value < minimum)):
-        raise ParameterError(f'parameter {name}: {value!r} is not an integer >= {minimum}')
-    if kind in (str, bool) and not isinstance(value, kind):
-        raise ParameterError(f'parameter {name}: {value!r} is not a {kind.__name__}')
-    return value
+                (self.kind is int and not isinstance(value, int)) or not math.isfinite(value):
+            raise bad
+        if self.lo is not None and (value <= self.lo if self.open_lo else value < self.lo):
+            raise bad
+        if self.hi is not None and (value >= self.hi if self.open_hi else value > self.hi):
+            raise bad
+        return self.kind(value)
+
+    def descriptor(self, text: str) -> ParameterDescriptor:
+        """The ROS descriptor: the range (closed: ROS has no open ones; the check is exact)
+        and read-only for a start-up parameter, so that a set reports why it cannot."""
+        desc = ParameterDescriptor(description=text + ('' if self.read_only else
+                                                      ' (may be changed while running)'),
+                                   read_only=self.read_only,
+                                   additional_constraints=self.allowed(),
+                                   # a float also takes an integer (-p alpha:=1)
+                                   dynamic_typing=self.kind is float and self.read_only)
+        if self.kind is float:
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(self.lo if self.lo is not None else -sys.float_info.max),
+                to_value=float(self.hi if self.hi is not None else sys.float_info.max),
+                step=0.0)]
+        elif self.kind is int:
+            desc.integer_range = [IntegerRange(
+                from_value=int(self.lo if self.lo is not None else -_INT_MAX),
+                to_value=int(self.hi if self.hi is not None else _INT_MAX), step=1)]
+        return desc
+
+
+def declare(node: Node, name: str, default, text: str, kind: type, *,
+            minimum: float | None = None, maximum: float | None = None,
+            positive: bool = False, below: float | None = None, read_only: bool = True):
+    """Declare an lb parameter, read and check its value once; return it.
+
+    Floats default to >= 0 (``positive``: > 0); ``minimum`` / ``maximum`` close the range,
+    ``below`` is an open upper bound. The descriptor carries the range and, for a start-up
+    parameter (``read_only``, the default), read_only: ``lb-param set`` (or ``ros2 param
+    set``) then fails with the reason instead of reporting success and changing nothing. A
+    parameter that may change while running (``read_only=False``) is checked again on every
+    set (``parameters_callback``), and the node reads it where it uses it.
+    """
+    if kind is float and minimum is None:
+        minimum = 0.0
+    spec = _Spec(kind, minimum, below if below is not None else maximum,
+                 positive and kind is float, below is not None, read_only)
+    specs = node.__dict__.setdefault(_SPECS, {})
+    if not specs:
+        _install_checks(node)
+    specs[name] = spec
+    try:
+        value = node.declare_parameter(name, default, spec.descriptor(text)).value
+    except (InvalidParameterTypeException, InvalidParameterValueException) as err:
+        given = getattr(err, 'parameter_value', None) or getattr(err, 'parameter', '')
+        raise ParameterError(f'parameter {name}: {given!r} is not {spec.allowed()}') from None
+    return spec.check(name, value)
+
+
+def _install_checks(node: Node) -> None:
+    """The node's set-parameters check: use_sim_time stays false, and a parameter that may
+    change is checked like at start-up (type and range, with the reason on refusal)."""
+    if node.get_parameter('use_sim_time').value:
+        raise ParameterError(SIM_TIME_REFUSED)
+
+    def check(params: list[Parameter]) -> SetParametersResult:
+        specs = node.__dict__.get(_SPECS, {})
+        for p in params:
+            if p.name == 'use_sim_time' and p.value:
+                return SetParametersResult(successful=False, reason=SIM_TIME_REFUSED)
+            spec = specs.get(p.name)
+            if spec is None or spec.read_only:
+                continue
+            try:
+                spec.check(p.name, p.value)
+            except ParameterError as err:
+                return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+    node.add_on_set_parameters_callback(check)
+
+
+def parameters_yaml(nodes: Sequence[Node]) -> str:
+    """The parameters in effect of ``nodes`` as a ROS 2 parameter file (one section each)."""
+    import yaml
+
+    doc = {}
+    for node in nodes:
+        values = {name: p.value for name, p in sorted(node._parameters.items())}
+        doc[node.get_fully_qualified_name()] = {
+            'ros__parameters': {k: (list(v) if isinstance(v, (tuple, list)) or
+                                    hasattr(v, 'tolist') else v) for k, v in values.items()}}
+    return yaml.safe_dump(doc, sort_keys=False)
+
+
+class ParameterRecord:
+    """Publishes the parameters in effect of a process's nodes on lb/parameters (transient
+    local: the bag recorder gets them), now and after every change."""
+
+    def __init__(self, publisher_node: Node, nodes: Sequence[Node] | None = None) -> None:
+        from lb_consensus_msgs.msg import NodeParameters
+        from lb_consensus.nodes import qos, topics
+
+        self.node = publisher_node
+        self.nodes = list(nodes) if nodes is not None else [publisher_node]
+        self._msg = NodeParameters
+        self._pub = publisher_node.create_publisher(NodeParameters, topics.PARAMETERS_TOPIC,
+                                                    qos.PARAMETERS_QOS)
+        for node in self.nodes:
+            node.add_post_set_parameters_callback(lambda _params: self.publish())
+        self.publish()
+
+    def publish(self) -> None:
+        msg = self._msg(node=self.node.get_fully_qualified_name(),
+                        parameters_yaml=parameters_yaml(self.nodes))
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        self._pub.publish(msg)
 
 
 def mode_parameter(value: str) -> Mode | None:

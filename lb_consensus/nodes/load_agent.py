@@ -23,13 +23,14 @@ from collections import deque
 import dataclasses
 import functools
 import json
+import sqlite3
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 from lb_consensus_msgs.msg import (ArrivalAck, Job, JobArrivals, JobsCompleted, JobTransfer,
-                                   LinkDelay, LoadStamped, RunControl, TopologyUpdate,
-                                   TransferAck, TransferRequest)
+                                   LinkDelay, LoadStamped, RunControl, RunTuning,
+                                   TopologyUpdate, TransferAck, TransferRequest)
 import numpy as np
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -39,8 +40,10 @@ from lb_consensus.core import workload
 from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
 from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
-    RunClock, run_node, stamp_to_ns
-from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
+    ParameterRecord, RunClock, run_node, stamp_to_ns
+from lb_consensus.nodes.diagnostics import declare_thresholds, DiagnosticsPublisher
+from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS, TUNING_QOS
+from lb_consensus.nodes.tuning import describe_tuning, tuning_from_msg
 from lb_consensus.core.scenario import load_scenario, Mode, parse_scenario, Scenario, ScenarioError
 from lb_consensus.nodes import topics
 
@@ -88,6 +91,10 @@ class LoadAgent(Node):
         # a bounded sample per link (the newest LATENCY_SAMPLES) for the summary
         self.latency_ms: dict[int, deque] = {}
         self._last_heard: dict[int, LoadStamped] = {}
+        self.journal_error = ''  # why the last journal commit failed ('' when it did not)
+        self.on_latency: Callable[[float, float], None] | None = None  # (time s, ms) heard
+        self._heard_s: float | None = None  # when a neighbour's load last arrived (monotonic)
+        self._started_s: float | None = None
         self._make_endpoints(cfg)
         self._created_ns = time.monotonic_ns()
         self._timer = None
@@ -96,17 +103,27 @@ class LoadAgent(Node):
                                      CONTROL_QOS)
             self.create_subscription(RunControl, topics.CONTROL_TOPIC, self.on_control,
                                      RUN_CONTROL_QOS)
+            self.create_subscription(RunTuning, topics.TUNING_TOPIC,
+                                     lambda msg: None if self.on_tuning(msg) else None,
+                                     TUNING_QOS)
             self._timer = self.create_timer(self._poll_period(), self.on_timer)
+            self.diagnostics = DiagnosticsPublisher(self, [self], self.diag_period,
+                                                    self.diag_window)
+            self.parameter_record = ParameterRecord(self)
 
     def _read_parameters(self) -> tuple[str, Mode | None, int, bool, str]:
-        """The start-up parameters (each checked once); returns those the core is built from."""
+        """The start-up parameters (each checked once); returns those the core is built from.
+        Where the scenario has a value (mode), it is the default: an explicit parameter
+        overrides it, and the parameter shows the value in effect."""
         self.agent_id = self._param('agent_id', 0, 'this agent\'s id', int, minimum=0)
         path = self._param('scenario', '', 'scenario YAML file (empty: the parameters below)',
                            str)
-        raw_mode = self._param('mode', '', "'' (the scenario's), 'paper' or 'jobs'", str)
-        mode = mode_parameter(raw_mode)
-        self.tick_period = self._param('tick_period', 0.1, 'seconds per tick', float,
-                                       positive=True)
+        self.scenario = self._load_scenario(path)
+        mode = mode_parameter(self._param(
+            'mode', self.scenario.protocol.mode, "'paper' or 'jobs' (default: the "
+            "scenario's; '' = the scenario's)", str))
+        self.tick_period = self._param('tick_period', 0.1, 'seconds per tick (lb/control '
+                                       'sets it when wait_for_start)', float, positive=True)
         self.max_ticks = self._param('ticks', 0, 'ticks to run, 0 = until stopped', int,
                                      minimum=0)
         self.wait_for_start = self._param('wait_for_start', False,
@@ -117,30 +134,32 @@ class LoadAgent(Node):
                             'sent again', int, minimum=1)
         self.print_summary = self._param('summary', False, 'print a JSON summary at exit', bool)
         redistribution = self._param('redistribution', True, 'apply the protocol (false: the '
-                                     'baseline without redistribution)', bool)
+                                     'baseline without redistribution); run-wide changes: '
+                                     'lb-param tune', bool)
         journal_dir = self._param('journal_dir', '', 'directory of the durable journal '
                                   '(empty: none); a restarted agent resumes from it', str)
         # injected faults on the exactly-once messages it receives (no netem here)
         self.fault_drop = self._param('fault_drop', 0.0, 'probability to lose an incoming '
-                                      'transfer, request, acknowledgement or arrival', float)
+                                      'transfer, request, acknowledgement or arrival; '
+                                      'run-wide changes: lb-param tune', float, below=1.0)
         self.fault_duplicate = self._param('fault_duplicate', 0.0, 'probability to take one '
-                                           'twice', float)
-        for name, value in (('fault_drop', self.fault_drop),
-                            ('fault_duplicate', self.fault_duplicate)):
-            if value >= 1.0:
-                raise ParameterError(f'parameter {name}: {value!r} is not in [0, 1)')
+                                           'twice; run-wide changes: lb-param tune', float,
+                                           below=1.0)
+        self.diag_period, self.diag_window = declare_thresholds(self)
         self._fault_rng = np.random.default_rng([self.agent_id, 4242])
         self.faults = {'dropped': 0, 'duplicated': 0}
         return path, mode, retry, redistribution, journal_dir
 
+    def _load_scenario(self, path: str) -> Scenario:
+        try:
+            return load_scenario(path) if path else self._scenario_from_parameters()
+        except ScenarioError as err:
+            raise ParameterError(str(err)) from None
+
     def _make_core(self, path: str, mode: Mode | None, retry: int,
                    redistribution: bool) -> AgentConfig:
-        """The scenario (a file, or the one-agent parameters) and the AgentCore it gives."""
+        """The AgentCore the scenario (a file, or the one-agent parameters) gives."""
         try:
-            if path:
-                self.scenario = load_scenario(path)
-            else:
-                self.scenario = self._scenario_from_parameters()
             cfg = AgentConfig.from_scenario(self.scenario, self.agent_id, mode=mode,
                                             retry_ticks=retry, redistribution=redistribution)
             if not path:  # a one-agent view: the neighbours' productivities are not known
@@ -151,6 +170,7 @@ class LoadAgent(Node):
         self.core = AgentCore(cfg, initial_jobs=initial_records(self.scenario, self.agent_id)
                               if cfg.mode == 'jobs' else [],
                               initial_queue=self.scenario.agents.initial_queue[self.agent_id])
+        self.core.faults.update(fault_drop=self.fault_drop, fault_duplicate=self.fault_duplicate)
         self._all_links_open = not path  # a parameter-only agent hears its neighbours always
         return cfg
 
@@ -259,7 +279,7 @@ class LoadAgent(Node):
             'agents': {'productivity': prod, 'initial_queue': queues},
             'links': {'kind': 'list', 'edges': edges},
             'protocol': {'weights': weights, 'step': alpha},
-            'ticks': max(self.max_ticks, 1)})
+            'ticks': 1})
 
     # -- links ------------------------------------------------------------------------------
 
@@ -289,8 +309,20 @@ class LoadAgent(Node):
         lat = self.latency_ms.get(j)
         if lat is None:
             lat = self.latency_ms[j] = deque(maxlen=LATENCY_SAMPLES)
-        lat.append((now_ns - stamp_to_ns(msg.header.stamp)) / 1e6)
+        ms = (now_ns - stamp_to_ns(msg.header.stamp)) / 1e6
+        lat.append(ms)
         self._last_heard[j] = msg
+        self._heard_s = time.monotonic()
+        if self.on_latency is not None:
+            self.on_latency(self._heard_s, ms)
+
+    def ticks_since_heard(self, now_s: float) -> float | None:
+        """Ticks since a neighbour's load last arrived (since the start if none did yet);
+        None before the start or without in-neighbours."""
+        if self._started_s is None or not self._load_subs:
+            return None
+        last = self._heard_s if self._heard_s is not None else self._started_s
+        return max(now_s - max(last, self._started_s), 0.0) / self.tick_period
 
     def _on_topology(self, msg: TopologyUpdate) -> None:
         src = np.asarray(msg.source_agents, dtype=np.int64)
@@ -320,12 +352,29 @@ class LoadAgent(Node):
         if msg.ticks:
             self.max_ticks = int(msg.ticks)
         self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period, 2)
+        self._started_s = time.monotonic()
         if self.restored_tick is not None:
             # a restarted agent goes on from now: the ticks it was down are a gap in the bag
             self.clock.skip_to(self.get_clock().now().nanoseconds)
         if self._timer is not None:
             self._timer.cancel()
             self._timer = self.create_timer(self._poll_period(), self.on_timer)
+
+    def on_tuning(self, msg: RunTuning) -> bool:
+        """A run-wide change (from run_coordinator): applied from its tick; True if new."""
+        change = tuning_from_msg(msg)
+        try:
+            new = self.core.tune(change)
+        except ValueError as err:
+            self.get_logger().error(f'tuning refused: {err}')
+            return False
+        if new and not self.shared:
+            late = change.from_tick <= self.core.last_computed
+            self.get_logger().info(
+                f'tuning {change.sequence} from tick {change.from_tick}: '
+                f'{describe_tuning(change)}' + (f' (heard at tick {self.tick}: late)'
+                                                if late else ''))
+        return new
 
     def _on_transfer(self, msg: JobTransfer) -> None:
         ack = self.core.on_transfer(int(msg.sender), int(msg.receiver), int(msg.transfer_id),
@@ -353,15 +402,15 @@ class LoadAgent(Node):
     def _faulty(self, callback):
         """The callback with the injected faults: a message is lost or taken twice on the
         way in (so a recorder still sees everything that was sent)."""
-        if not (self.fault_drop or self.fault_duplicate):
-            return callback
+        faults = self.core.faults  # the probabilities in effect (run-wide tuning changes them)
 
         def wrapped(msg) -> None:
-            if self.fault_drop and self._fault_rng.random() < self.fault_drop:
+            drop, dup = faults['fault_drop'], faults['fault_duplicate']
+            if drop and self._fault_rng.random() < drop:
                 self.faults['dropped'] += 1
                 return
             callback(msg)
-            if self.fault_duplicate and self._fault_rng.random() < self.fault_duplicate:
+            if dup and self._fault_rng.random() < dup:
                 self.faults['duplicated'] += 1
                 callback(msg)
         return wrapped
@@ -402,6 +451,7 @@ class LoadAgent(Node):
             if not self._neighbours_discovered() and waited < self.discovery_timeout:
                 return
             self.clock = RunClock(now, self.tick_period, 2)
+            self._started_s = time.monotonic()
         # phase 2t: publish the state of tick t; phase 2t + 1: the step of tick t. Late
         # timer callbacks run every phase that came due, in order.
         for phase in self.clock.due(now):
@@ -461,7 +511,13 @@ class LoadAgent(Node):
         if self.journal is not None:
             snap = self.core.snapshot()
             snap['outbox'] = {'tick': t, 'completed': list(act.completed)}
-            self.journal.commit(t, snap)
+            try:
+                self.journal.commit(t, snap)
+            except (JournalError, OSError, sqlite3.Error) as err:
+                # the run goes on without durability; /diagnostics says ERROR
+                if not self.journal_error:
+                    self.get_logger().error(f'journal commit of tick {t} failed: {err}')
+                self.journal_error = str(err)
             held, self._held = self._held, []
             for pub, msg in held:
                 self._emit(pub, msg)
@@ -512,6 +568,10 @@ class LoadAgent(Node):
                 'late_phases': self.clock.missed if self.clock else 0,
                 'max_late_ms': round(self.clock.max_late_ms, 2) if self.clock else None,
                 'counters': self.core.counters, 'faults': self.faults,
+                'tunings_applied': self.core.tunings_applied,
+                'tunings_late': self.core.tunings_late,
+                'step_size': self.core.cfg.step_at(max(self.tick, 0)),
+                'journal_error': self.journal_error or None,
                 'pending_jobs': len(self.core.pending_jobs()), 'heard': heard}
 
 

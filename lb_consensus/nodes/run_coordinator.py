@@ -19,6 +19,7 @@ did not complete in time (one line says what was missing), 2 for a bad parameter
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from typing import Any
@@ -29,7 +30,8 @@ from rclpy.node import Node
 from lb_consensus.core.scenario import Scenario
 from lb_consensus.nodes import topics
 from lb_consensus.nodes.common import declare, declare_scenario, mode_parameter, ns_to_stamp, \
-    run_node
+    ParameterRecord, run_node
+from lb_consensus.nodes.tuning import RunTuner
 from lb_consensus.nodes.qos import RUN_CONTROL_QOS
 
 __all__ = ['RunCoordinator', 'main', 'load_readers', 'recorder_hears_all']
@@ -71,7 +73,8 @@ class RunCoordinator(Node):
         self.print_summary = declare(self, 'summary', False, 'print a JSON summary', bool)
         self.scenario: Scenario = declare_scenario(self)
         n = self.scenario.n
-        self.ticks = declare(self, 'ticks', 0, "ticks of the run (0 = the scenario's)", int,
+        self.ticks = declare(self, 'ticks', self.scenario.ticks, "ticks of the run (default: "
+                             "the scenario's; 0 = the scenario's)", int,
                              minimum=0) or self.scenario.ticks
         self.tick_period = declare(self, 'tick_period', 0.1, 'seconds per tick', float,
                                    positive=True)
@@ -92,8 +95,11 @@ class RunCoordinator(Node):
         self.margin = declare(self, 'start_margin', 0.5, 's from discovery to tick 0', float)
         self.readers = load_readers(self.scenario)
         self._pub = self.create_publisher(RunControl, topics.CONTROL_TOPIC, RUN_CONTROL_QOS)
+        self.tuner = RunTuner(self)
+        self.parameter_record = ParameterRecord(self)
         self.t0 = time.monotonic()
         self.discovered_s: float | None = None
+        self.start_ns: int | None = None
         self.end: float | None = None
         self.failed = ''
 
@@ -137,6 +143,8 @@ class RunCoordinator(Node):
                          mode=self.mode or self.scenario.protocol.mode)
         msg.header.stamp = self.get_clock().now().to_msg()
         self._pub.publish(msg)
+        self.start_ns = start_ns
+        self.tuner.started()
         self.end = time.monotonic() + self.margin + self.ticks * self.tick_period + END_MARGIN_S
         self.get_logger().info(
             f'{self.control_readers} nodes discovered in {self.discovered_s:.1f} s; '
@@ -146,7 +154,15 @@ class RunCoordinator(Node):
         return {'node': 'run_coordinator', 'started': self.end is not None,
                 'discovered_s': (round(self.discovered_s, 3)
                                  if self.discovered_s is not None else None),
-                'ticks': self.ticks, 'control_readers': self.control_readers}
+                'ticks': self.ticks, 'control_readers': self.control_readers,
+                'tunings': self.tuner.published}
+
+    def current_tick(self) -> int | None:
+        """The tick running now (negative before tick 0); None before the start."""
+        if self.start_ns is None:
+            return None
+        return math.floor((self.get_clock().now().nanoseconds - self.start_ns) / 1e9
+                          / self.tick_period)
 
 
 def main(args: list[str] | None = None) -> int:
