@@ -43,6 +43,8 @@ from lb_consensus.nodes.launch_plan import LaunchError, namespace, parse_agents,
 
 __all__ = ['main']
 
+# above this many agents, agent_host starts no parameter services (six per agent to discover)
+MAX_PARAMETER_SERVICES = 64
 # after the last tick, how long agents get to leave before they count as failed: their grace
 # period (3 ticks + 0.5 s), the flush of their publishers (5 s) and the exit watchdog (10 s;
 # its faulthandler backstop 15 s, nodes/common.py), with room for a busy machine
@@ -102,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--namespace', default='', metavar='NS',
                         help='run every node under the ROS namespace NS (e.g. /run_a): '
                         'runs in different namespaces do not hear each other')
+    parser.add_argument('--params-file', action='append', default=[], type=Path,
+                        metavar='FILE', help='a ROS 2 parameter file for every node, applied '
+                        'after the run\'s own (its values win); may repeat')
     parser.add_argument('--discovery-timeout', type=float, default=None,
                         help='seconds to wait for discovery (default 20 + n / 20)')
     return _run(parser.parse_args(argv))
@@ -133,6 +138,8 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
             raise LaunchError(f'{flag}: {value} is not in [0, 1)')
     if args.duration is not None and args.duration <= 0:
         raise LaunchError(f'--duration: {args.duration} is not > 0')
+    for f in args.params_file:
+        _check_params_file(f)
     if args.bag is not None and args.bag.exists():
         raise LaunchError(f'--bag: {args.bag} exists already; give a new directory')
     if args.hosts < 1 or (args.secondary and args.hosts != 1):
@@ -145,6 +152,21 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
     if args.duration is not None:
         ticks = max(1, int(args.duration / args.tick_period))
     return scenario, ticks, share
+
+
+def _check_params_file(path: Path) -> None:
+    """A --params-file the nodes can read (rcl would stop every one of them otherwise)."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise LaunchError(f'--params-file: {path}: {str(err).splitlines()[0]}') from None
+    if not isinstance(doc, dict) or not all(
+            isinstance(v, dict) and isinstance(v.get('ros__parameters'), dict)
+            for v in doc.values()):
+        raise LaunchError(f'--params-file: {path} is not a ROS 2 parameter file (NODE: '
+                          'ros__parameters: {name: value})')
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -164,7 +186,12 @@ def _run(args: argparse.Namespace) -> int:
                  ticks=ticks, discovery_timeout=args.discovery_timeout or 0.0,
                  topology_managers=args.hosts,
                  # this launcher's own reader, and a topology manager per other host
-                 readers_elsewhere=1 + args.hosts - 1))
+                 readers_elsewhere=1 + args.hosts - 1),
+             params_file=(logs / 'params.yaml').resolve(),
+             user_params=[f.resolve() for f in args.params_file],
+             parameter_services=scenario.n <= MAX_PARAMETER_SERVICES)
+    p.write_parameters(logs / 'params.yaml', f'the parameters of the run {scenario.name}, '
+                       f'written by lb-launch')
     kills = _parse_kills(args.kill, list(p.commands))
     role = ' (secondary)' if args.secondary else (f' (primary of {args.hosts} hosts)'
                                                   if args.hosts > 1 else '')
@@ -177,6 +204,10 @@ def _run(args: argparse.Namespace) -> int:
     for cmd in p.commands.values():
         print('  $ ' + shown(cmd))
     (logs / 'commands.json').write_text(json.dumps(p.commands, indent=1))
+    print(f'lb-launch: parameters in {logs / "params.yaml"}'
+          + ''.join(f', then {f}' for f in args.params_file)
+          + ('' if scenario.n <= MAX_PARAMETER_SERVICES or args.agents_per_process <= 1 else
+             f'; no parameter services on the agents (more than {MAX_PARAMETER_SERVICES})'))
     run = _Launch(args, scenario, p, logs, bag is not None)
     try:
         run.start_processes()
@@ -214,6 +245,7 @@ class _Launch:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.t0 = time.monotonic()
+        self.tick_period = args.tick_period  # until the RunControl says
 
     @property
     def agents(self) -> list[str]:
@@ -233,8 +265,9 @@ class _Launch:
         from lb_consensus.nodes.qos import RUN_CONTROL_QOS
 
         timeout = self.args.discovery_timeout or 20.0 + self.scenario.n / 20
-        start_ns, ticks = _wait_for_start(self.node, self.executor, RunControl, RUN_CONTROL_QOS,
-                                          timeout=timeout, procs=self.procs, logs=self.logs)
+        start_ns, ticks, self.tick_period = _wait_for_start(
+            self.node, self.executor, RunControl, RUN_CONTROL_QOS, timeout=timeout,
+            procs=self.procs, logs=self.logs)
         who = 'the primary' if self.args.secondary else 'run_coordinator'
         print(f'lb-launch: {who} started the run after {time.monotonic() - self.t0:.1f} s; '
               f'tick 0 at {(start_ns - self.node.get_clock().now().nanoseconds) / 1e9:+.1f} s',
@@ -247,7 +280,7 @@ class _Launch:
         durable = agents + [k for k in procs if k == 'job_source']
         now_ns = self.node.get_clock().now().nanoseconds
         start_mono = time.monotonic() + (start_ns - now_ns) / 1e9
-        end = start_mono + ticks * args.tick_period + EXIT_MARGIN_S
+        end = start_mono + ticks * self.tick_period + EXIT_MARGIN_S
         while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
             self.executor.spin_once(timeout_sec=0.1)
             while kills and time.monotonic() >= start_mono + kills[0][0]:
@@ -256,7 +289,7 @@ class _Launch:
                     procs[name].kill()
                     self.killed.append(name)
                     print(f'lb-launch: --kill: SIGKILL {name} at +{when:g} s (tick '
-                          f'{int(when / args.tick_period)})', flush=True)
+                          f'{int(when / self.tick_period)})', flush=True)
             if args.restart:
                 _restart_crashed(procs, durable, self.plan, self.outs, self.restarts)
         self.failed += [f'{k}: still running after its ticks' for k in agents
@@ -304,9 +337,9 @@ class _Launch:
 
 
 def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs,
-                    logs: Path) -> tuple[int, int]:
-    """The run's RunControl (its start time in ns, its ticks); LaunchError when a child
-    exits first (with the last line of its log) or none comes."""
+                    logs: Path) -> tuple[int, int, float]:
+    """The run's RunControl (its start time in ns, its ticks and tick period); LaunchError
+    when a child exits first (with the last line of its log) or none comes."""
     from lb_consensus.nodes import topics
     from lb_consensus.nodes.common import stamp_to_ns
 
@@ -324,7 +357,7 @@ def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs,
             executor.spin_once(timeout_sec=0.1)
     finally:
         node.destroy_subscription(sub)
-    return stamp_to_ns(got[0].start_time), int(got[0].ticks)
+    return stamp_to_ns(got[0].start_time), int(got[0].ticks), float(got[0].tick_period)
 
 
 def _last_line(log: Path) -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 import os
 import shutil
 import sys
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 from lb_consensus.core.scenario import Scenario
 
@@ -53,14 +53,32 @@ def executable(name: str) -> str:
     return found
 
 
+ALL_NODES = '/**'  # the parameter file's section every node reads
+ALL_NAMESPACES = '/**'  # '/**/run_coordinator': that node, in any namespace
+
+
 class Plan:
-    """The processes of a run: name -> command line."""
+    """The processes of a run (name -> command line) and their parameters (file section ->
+    name -> value: the run's ROS 2 parameter file)."""
 
     def __init__(self) -> None:
         self.commands: dict[str, list[str]] = {}
+        self.parameters: dict[str, dict[str, Any]] = {}
 
     def add(self, name: str, cmd: list[str]) -> None:
         self.commands[name] = cmd
+
+    def write_parameters(self, path: Path, title: str = '') -> Path:
+        """The parameter file of the run (``--ros-args --params-file`` takes it)."""
+        import yaml
+
+        doc = {section: {'ros__parameters': values} for section, values in
+               self.parameters.items()}
+        head = (f'# {title}\n' if title else '') + (
+            '# Every node reads the sections that match its name (/** matches all); a node\n'
+            '# takes the parameters it declares and ignores the others.\n')
+        path.write_text(head + yaml.safe_dump(doc, sort_keys=False))
+        return path
 
 
 def parse_agents(text: str, n: int) -> list[int]:
@@ -115,71 +133,109 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          bag: Path | None, tick_period: float, redistribution: bool = True,
          journal: Path | None = None, faults: tuple[float, float] = (0.0, 0.0),
          agents: list[int] | None = None, job_source: bool = True,
-         start: Start | None = Start(), run_namespace: str = '') -> Plan:
+         start: Start | None = Start(), run_namespace: str = '',
+         params_file: Path | None = None, user_params: Sequence[Path] = (),
+         parameter_services: bool = True) -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
     a host that waits for another host's); ``run_namespace``: the whole run under it
-    ('run_a' or '/run_a'; LaunchError if it is not a ROS namespace).
+    ('run_a' or '/run_a'; LaunchError if it is not a ROS namespace). The parameters go on
+    the command lines (``-p``), or, with ``params_file``, into that ROS 2 parameter file
+    (``Plan.write_parameters`` writes it; ``Plan.parameters`` is its content), followed by
+    the ``user_params`` files, whose values win (rcl applies them in order).
     """
     ns = namespace(run_namespace)
-    common = ['-p', f'scenario:={config}', '-p', 'summary:=true']
-    if ns:
-        common = ['-r', f'__ns:={ns}'] + common
-    agent = common + ['-p', 'wait_for_start:=true', '-p', f'tick_period:={tick_period!r}']
-    if journal is not None:
-        agent += ['-p', f'journal_dir:={journal}']
-    if faults[0]:
-        agent += ['-p', f'fault_drop:={faults[0]!r}']
-    if faults[1]:
-        agent += ['-p', f'fault_duplicate:={faults[1]!r}']
-    if mode:
-        agent += ['-p', f'mode:={mode}']
+    run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
+                           'tick_period': float(tick_period)}
     if not redistribution:
-        agent += ['-p', 'redistribution:=false']
+        run['redistribution'] = False
+    if journal is not None:
+        run['journal_dir'] = str(journal)
+    run.update({k: float(v) for k, v in (('fault_drop', faults[0]),
+                                          ('fault_duplicate', faults[1])) if v})
+    if mode:
+        run['mode'] = mode
     p = Plan()
+    p.parameters[ALL_NODES] = run
+    if bag is not None:
+        p.parameters[f'{ALL_NAMESPACES}/bag_recorder'] = {'bag': str(bag)}
+    head = (['-r', f'__ns:={ns}'] if ns else [])
+
+    def args(*sections: str, node_params: tuple[str, ...] = ()) -> list[str]:
+        """The ROS arguments of a process: its namespace, then its parameters."""
+        if params_file is not None:
+            files = [a for f in (params_file, *user_params) for a in ('--params-file', str(f))]
+            return head + files + list(node_params)
+        flat = {k: v for sec in sections for k, v in p.parameters.get(sec, {}).items()}
+        return head + [a for k, v in flat.items() for a in ('-p', f'{k}:={_value(v)}')] + \
+            list(node_params)
+    _agents(p, scenario, agents, per_process, args, parameter_services)
+    common = {k: run[k] for k in ('scenario', 'summary')}
+    if params_file is None:  # -p: only what the node takes (the file has one section)
+        p.parameters['_common'] = common
+    sections = (ALL_NODES,) if params_file is not None else ('_common',)
+    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(*sections)])
+    if job_source:
+        source = {'journal_dir': str(journal)} if journal is not None else {}
+        p.parameters['_source'] = source
+        p.add('job_source', [executable('job_source'), '--ros-args',
+                             *args(*sections, '_source')])
+    if bag is not None:
+        p.add('bag_recorder', [executable('bag_recorder'), '--ros-args',
+                               *args(f'{ALL_NAMESPACES}/bag_recorder')])
+    if start is not None:
+        _coordinator(p, start, bag is not None, args)
+    for private in ('_common', '_source'):
+        p.parameters.pop(private, None)
+    return p
+
+
+def _coordinator(p: Plan, start: Start, recorder: bool,
+                 args: Callable[..., list[str]]) -> None:
+    """The run coordinator: it waits for every lb/control reader of the plan (one per agent
+    process, the topology manager, the job source, the recorder) and the others."""
+    coord: dict[str, Any] = {'control_readers': len(p.commands) + start.readers_elsewhere,
+                             'topology_managers': start.topology_managers}
+    if start.ticks:
+        coord['ticks'] = start.ticks
+    if recorder:
+        coord['recorder'] = True
+    if start.discovery_timeout:
+        coord['discovery_timeout'] = float(start.discovery_timeout)
+    p.parameters[f'{ALL_NAMESPACES}/run_coordinator'] = coord
+    run = {k: v for k, v in p.parameters[ALL_NODES].items() if k not in (
+        'wait_for_start', 'journal_dir')}
+    p.parameters['_coordinator'] = run
+    p.add('run_coordinator', [executable('run_coordinator'), '--ros-args',
+                              *args('_coordinator', f'{ALL_NAMESPACES}/run_coordinator')])
+    p.parameters.pop('_coordinator')
+
+
+def _agents(p: Plan, scenario: Scenario, agents: list[int] | None, per_process: int,
+            args: Callable[..., list[str]], parameter_services: bool) -> None:
+    """The agents' processes: one per agent, or agent_host with ``per_process`` each."""
     ids = list(range(scenario.n)) if agents is None else agents
     if per_process <= 1:
         for i in ids:
             p.add(f'agent_{i}', [executable('load_agent'), '--ros-args', '-r',
-                                 f'__node:=load_agent_{i}', '-p', f'agent_id:={i}', *agent])
-    else:
-        for first, last in _ranges(ids):
-            for lo in range(first, last + 1, per_process):
-                hi = min(lo + per_process - 1, last)
-                p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
-                                            '--executor', 'events', '--ros-args', *agent])
-    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *common])
-    if job_source:
-        source = common + (['-p', f'journal_dir:={journal}'] if journal is not None else [])
-        p.add('job_source', [executable('job_source'), '--ros-args', *source])
-    if bag is not None:
-        recorder = ['-r', f'__ns:={ns}'] if ns else []
-        p.add('bag_recorder', [executable('bag_recorder'), '--ros-args', *recorder,
-                               '-p', f'bag:={bag}'])
-    if start is not None:
-        p.add('run_coordinator', _coordinator(p, common, start, mode=mode,
-                                              tick_period=tick_period, recorder=bag is not None))
-    return p
+                                 f'__node:=load_agent_{i}',
+                                 *args(ALL_NODES, node_params=('-p', f'agent_id:={i}'))])
+        return
+    services = [] if parameter_services else ['--parameter-services', 'off']
+    for first, last in _ranges(ids):
+        for lo in range(first, last + 1, per_process):
+            hi = min(lo + per_process - 1, last)
+            p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
+                                        '--executor', 'events', *services, '--ros-args',
+                                        *args(ALL_NODES)])
 
 
-def _coordinator(p: Plan, common: list[str], start: Start, *, mode: str | None,
-                 tick_period: float, recorder: bool) -> list[str]:
-    """The run coordinator's command: it waits for every lb/control reader of the plan (one
-    per agent process, the topology manager, the job source, the recorder) and the others."""
-    readers = len(p.commands) + start.readers_elsewhere
-    cmd = [executable('run_coordinator'), '--ros-args', *common,
-           '-p', f'tick_period:={tick_period!r}', '-p', f'control_readers:={readers}',
-           '-p', f'topology_managers:={start.topology_managers}']
-    if start.ticks:
-        cmd += ['-p', f'ticks:={start.ticks}']
-    if mode:
-        cmd += ['-p', f'mode:={mode}']
-    if recorder:
-        cmd += ['-p', 'recorder:=true']
-    if start.discovery_timeout:
-        cmd += ['-p', f'discovery_timeout:={start.discovery_timeout!r}']
-    return cmd
+def _value(v: Any) -> str:
+    """A parameter value as ``-p name:=value`` takes it (YAML)."""
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    return repr(v) if isinstance(v, float) else str(v)
 
 
 def shown(cmd: list[str]) -> str:
