@@ -31,7 +31,7 @@ from lb_consensus.core import workload
 from lb_consensus.nodes import topics
 from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, \
-    ParameterError, RunClock, run_node, stamp_to_ns
+    ParameterError, ParameterRecord, RunClock, run_node, stamp_to_ns
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
 
 __all__ = ['JobSource', 'main']
@@ -67,6 +67,7 @@ class JobSource(Node):
         self.restored_tick: int | None = None  # the first tick not emitted before a restart
         journal_dir = declare(self, 'journal_dir', '', 'directory of the durable journal '
                               '(empty: none); a restarted source resumes from it', str)
+        self.parameter_record = ParameterRecord(self)
         if journal_dir:
             try:
                 self.journal = Journal(journal_dir, 'job_source')

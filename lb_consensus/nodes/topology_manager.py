@@ -16,8 +16,8 @@ from lb_consensus_msgs.msg import RunControl, TopologyUpdate
 from rclpy.node import Node
 from rclpy.timer import Timer
 
-from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, RunClock, \
-    run_node
+from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, \
+    ParameterRecord, RunClock, run_node
 from lb_consensus.nodes.qos import CONTROL_QOS, RUN_CONTROL_QOS
 from lb_consensus.core.topology import draw_links
 from lb_consensus.nodes import topics
@@ -42,6 +42,7 @@ class TopologyManager(Node):
         self.open_counts: dict[tuple[int, int], int] = {}
         self.done = False
         self._pub = self.create_publisher(TopologyUpdate, topics.TOPOLOGY_TOPIC, CONTROL_QOS)
+        self.parameter_record = ParameterRecord(self)
         self.create_subscription(RunControl, topics.CONTROL_TOPIC, self._on_control,
                                  RUN_CONTROL_QOS)
         self._timer: Timer | None = None
