@@ -12,6 +12,7 @@
   <depend>std_msgs</depend>
   <depend>builtin_interfaces</depend>
   <depend>rcl_interfaces</depend>
+  <depend>diagnostic_msgs</depend>
   <depend>lb_consensus_msgs</depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- ros2 launch lb_consensus lb.launch.py -->

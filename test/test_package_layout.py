@@ -37,6 +37,7 @@ def test_package_xml_is_format3_ament_python():
 ROSDEP_KEYS = {
     'rclpy': 'rclpy', 'std_msgs': 'std_msgs', 'builtin_interfaces': 'builtin_interfaces',
     'rcl_interfaces': 'rcl_interfaces', 'lb_consensus_msgs': 'lb_consensus_msgs',
+    'diagnostic_msgs': 'diagnostic_msgs',
     'ament_index_python': 'ament_index_python', 'launch': 'launch',
     'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
     'ruamel': 'python3-ruamel.yaml', 'matplotlib': 'python3-matplotlib',

@@ -140,9 +140,11 @@ def declare(node: Node, name: str, default, text: str, kind: type, *,
     specs[name] = spec
     try:
         value = node.declare_parameter(name, default, spec.descriptor(text)).value
-    except (InvalidParameterTypeException, InvalidParameterValueException) as err:
-        given = getattr(err, 'parameter_value', None) or getattr(err, 'parameter', '')
-        raise ParameterError(f'parameter {name}: {given!r} is not {spec.allowed()}') from None
+    except (InvalidParameterTypeException, InvalidParameterValueException):
+        # the value given (-p, --params-file) is in the node's overrides
+        given = getattr(node, '_parameter_overrides', {}).get(name)
+        value = given.value if given is not None else default
+        raise ParameterError(f'parameter {name}: {value!r} is not {spec.allowed()}') from None
     return spec.check(name, value)
 
 

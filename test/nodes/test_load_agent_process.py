@@ -82,7 +82,7 @@ def test_bad_parameter_is_one_clear_line(ros_env, param, value, expect):
     ('load_agent', ['-p', 'scenario:={six}', '-p', 'journal_dir:={file}'],
      'load_agent: parameter journal_dir: '),
     ('load_agent', ['-p', 'scenario:={six}', '-p', 'fault_drop:=1.0'],
-     'parameter fault_drop: 1.0 is not in [0, 1)'),
+     'parameter fault_drop: 1.0 is not a finite number >= 0 and < 1'),
     ('bag_recorder', ['-p', 'bag:={file}'], 'bag_recorder: parameter bag: '),
 ])
 def test_every_node_rejects_a_bad_parameter_in_one_line(ros_env, tmp_path, exe, args, expect):
