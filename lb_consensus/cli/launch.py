@@ -34,7 +34,7 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 from lb_consensus.core.scenario import load_scenario, Scenario
 from lb_consensus.cli.errors import command, Parser
@@ -43,6 +43,7 @@ from lb_consensus.nodes.launch_plan import LaunchError, namespace, parse_agents,
 
 __all__ = ['main']
 
+PROGRESS_EVERY_S = 5.0  # the progress line when stdout is not a terminal
 # above this many agents, agent_host starts no parameter services (six per agent to discover)
 MAX_PARAMETER_SERVICES = 64
 # after the last tick, how long agents get to leave before they count as failed: their grace
@@ -275,25 +276,45 @@ class _Launch:
         return start_ns, ticks
 
     def supervise(self, start_ns: int, ticks: int, kills: list[tuple[float, str]]) -> None:
-        """Until the agents are done: the --kill schedule, restarts from the journals."""
+        """Until the agents are done: the --kill schedule, restarts from the journals, and the
+        progress line (tick t/T, the spread of the loads, jobs done, from /diagnostics)."""
+        from lb_consensus.cli.live import LiveView, progress_line, ProgressPrinter
+
         args, procs, agents = self.args, self.procs, self.agents
         durable = agents + [k for k in procs if k == 'job_source']
         now_ns = self.node.get_clock().now().nanoseconds
         start_mono = time.monotonic() + (start_ns - now_ns) / 1e9
         end = start_mono + ticks * self.tick_period + EXIT_MARGIN_S
-        while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
-            self.executor.spin_once(timeout_sec=0.1)
-            while kills and time.monotonic() >= start_mono + kills[0][0]:
-                when, name = kills.pop(0)
-                if procs[name].poll() is None:
-                    procs[name].kill()
-                    self.killed.append(name)
-                    print(f'lb-launch: --kill: SIGKILL {name} at +{when:g} s (tick '
-                          f'{int(when / self.tick_period)})', flush=True)
-            if args.restart:
-                _restart_crashed(procs, durable, self.plan, self.outs, self.restarts)
+        view = LiveView(self.node, args.namespace)
+        printer = ProgressPrinter(sys.stdout, every_s=PROGRESS_EVERY_S)
+        shown = 0.0
+        try:
+            while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
+                self.executor.spin_once(timeout_sec=0.1)
+                if time.monotonic() - shown >= 0.5 and view.agents():
+                    printer.update(progress_line(view.progress()))
+                    shown = time.monotonic()
+                self._kill_due(kills, start_mono, printer)
+                if args.restart:
+                    _restart_crashed(procs, durable, self.plan, self.outs, self.restarts,
+                                     printer.message)
+        finally:
+            if view.agents():
+                printer.update(progress_line(view.progress()))
+            printer.finish()
+            view.destroy()
         self.failed += [f'{k}: still running after its ticks' for k in agents
                         if procs[k].poll() is None]
+
+    def _kill_due(self, kills: list[tuple[float, str]], start_mono: float, printer) -> None:
+        """SIGKILL the children whose --kill time came."""
+        while kills and time.monotonic() >= start_mono + kills[0][0]:
+            when, name = kills.pop(0)
+            if self.procs[name].poll() is None:
+                self.procs[name].kill()
+                self.killed.append(name)
+                printer.message(f'lb-launch: --kill: SIGKILL {name} at +{when:g} s (tick '
+                                f'{int(when / self.tick_period)})')
 
     def stop(self) -> None:
         """Agents first, then the rest; the recorder closes its bag by itself."""
@@ -369,7 +390,8 @@ def _last_line(log: Path) -> str:
     return lines[-1].strip() if lines else f'see {log}'
 
 
-def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int]) -> None:
+def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int],
+                     say: Callable[[str], None] = print) -> None:
     """Start again, with the same command (and journal), every agent process that died."""
     for name in agents:
         code = procs[name].poll()
@@ -378,7 +400,7 @@ def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int]) -> 
         restarts[name] = restarts.get(name, 0) + 1
         outs[name].write(f'\n--- lb-launch: exit code {code}; restart {restarts[name]} ---\n')
         outs[name].flush()
-        print(f'lb-launch: {name} exited with code {code}; restarting it from its journal')
+        say(f'lb-launch: {name} exited with code {code}; restarting it from its journal')
         procs[name] = subprocess.Popen(p.commands[name], stdout=outs[name],
                                        stderr=subprocess.STDOUT, start_new_session=True)
 
