@@ -21,7 +21,7 @@ from rclpy.parameter import Parameter
 
 from lb_consensus.core.scenario import Mode, MODES
 
-__all__ = ['ParameterError', 'ParameterRecord', 'SIM_TIME_REFUSED', 'declare',
+__all__ = ['ParameterError', 'ParameterRecord', 'SIM_TIME_REFUSED', 'add_check', 'declare',
            'declare_scenario', 'mode_parameter', 'parameters_yaml', 'stamp_to_ns', 'ns_to_stamp',
            'RunClock', 'run_node', 'flush_publishers', 'exit_watchdog', 'shut_down']
 
@@ -53,6 +53,7 @@ def ns_to_stamp(ns: int) -> Time:
 
 _INT_MAX = 2**63 - 1
 _SPECS = '_lb_parameter_specs'  # the node attribute: name -> _Spec of its lb parameters
+_CHECKS = '_lb_parameter_checks'  # the node attribute: further checks (add_check)
 SIM_TIME_REFUSED = ('parameter use_sim_time: true is not supported: lb_consensus runs on '
                     'wall time (tick t starts at the RunControl start_time + t * tick_period '
                     'on every host); leave use_sim_time false')
@@ -166,8 +167,19 @@ def _install_checks(node: Node) -> None:
                 spec.check(p.name, p.value)
             except ParameterError as err:
                 return SetParametersResult(successful=False, reason=str(err))
-        return SetParametersResult(successful=True)
+        result = SetParametersResult(successful=True)
+        for more in node.__dict__.get(_CHECKS, []):
+            result = more(params)
+            if not result.successful:
+                break
+        return result
     node.add_on_set_parameters_callback(check)
+
+
+def add_check(node: Node, check: Callable[[list[Parameter]], SetParametersResult]) -> None:
+    """A further set-parameters check of an lb node, run after the type and range checks;
+    its result (and reason, also on success) is the set's (rclpy keeps only the last one)."""
+    node.__dict__.setdefault(_CHECKS, []).append(check)
 
 
 def parameters_yaml(nodes: Sequence[Node]) -> str:

@@ -25,7 +25,7 @@ from rclpy.parameter import Parameter
 
 from lb_consensus.core.agent_core import Tuning
 from lb_consensus.nodes import topics
-from lb_consensus.nodes.common import declare, ParameterError
+from lb_consensus.nodes.common import add_check, declare, ParameterError
 from lb_consensus.nodes.qos import TUNING_QOS
 
 if TYPE_CHECKING:
@@ -90,7 +90,7 @@ class RunTuner:
         self._pub = node.create_publisher(RunTuning, topics.TUNING_TOPIC, TUNING_QOS)
         self.published: list[dict[str, Any]] = []
         self._pending: tuple[Tuning, str] | None = None
-        node.add_on_set_parameters_callback(self._check)
+        add_check(node, self._check)
         node.add_post_set_parameters_callback(self._after)
 
     def started(self) -> None:
@@ -111,10 +111,9 @@ class RunTuner:
             change = self._change(values, at)
         except ParameterError as err:
             return SetParametersResult(successful=False, reason=str(err))
-        self._pending = (change, 'lb-param')
-        return SetParametersResult(successful=True, reason=(
-            f'{describe_tuning(change)} from tick {change.from_tick} '
-            f'(RunTuning {change.sequence})'))
+        self._pending = (change, 'a parameter client')
+        # rclpy drops the reason of a success: the RunTuning on lb/tuning says the tick
+        return SetParametersResult(successful=True)
 
     def _change(self, values: dict[str, Any], at: int | None) -> Tuning:
         node = self.node
