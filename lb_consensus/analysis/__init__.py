@@ -20,6 +20,9 @@ any machine. The steps, each a function of the previous one's result:
 5. :func:`compare_theory`: measured against averaged trajectories (nominal scenario and the
    scenario rebuilt from the estimates), time to eps-consensus against T(eps), the step
    condition and the paper's assumptions A1-A3.
+6. :func:`segments`: the run split at its run-wide parameter changes (the RunTunings of
+   ``lb/tuning``), each segment against the averaged model of its own parameters started
+   from the loads measured at its first tick, and whether every agent switched on time.
 
 Conventions as in ``lb_consensus.core.scenario``: agents 0..n-1, link (source j, target i) means
 i hears j; ticks 0..T-1 are the ticks of the LoadStamped in the bag.
@@ -36,11 +39,14 @@ from lb_consensus.analysis.ledger import (
     AgentCheck, BatchCounts, Finding, FindingCounts, FindingLists, FINDINGS, HeldAtEnd,
     JobLedger, Ledger, ledger, LedgerStatus, MissingMessages, TransferCounts, WorkLedger)
 from lb_consensus.analysis.metrics import FinalFigures, Metrics, metrics, Sojourn, SojournStats
-from lb_consensus.analysis.run import AnalysisError, ArrivedJobs, load_run, Run
+from lb_consensus.analysis.run import AnalysisError, ArrivedJobs, load_run, Run, Tuning
+from lb_consensus.analysis.segments import (LateSwitch, Segment, segment_scenario, SegmentModel,
+                                            segments)
 from lb_consensus.analysis.summary import analyse_run, AnalysisResult, summary_rows
 
 __all__ = ['AnalysisError', 'Run', 'analyse_run', 'compare_theory', 'estimated_scenario',
-           'estimates', 'ledger', 'load_run', 'metrics', 'summary_rows',
+           'estimates', 'ledger', 'load_run', 'metrics', 'segment_scenario', 'segments',
+           'summary_rows',
            # the results, typed (keys as in ``lb-analyze --json``; report.Numbers is its JSON)
            'AnalysisResult', 'ArrivedJobs', 'Metrics', 'FinalFigures', 'Sojourn',
            'SojournStats', 'Ledger', 'JobLedger', 'WorkLedger', 'AgentCheck', 'BatchCounts',
@@ -50,4 +56,5 @@ __all__ = ['AnalysisError', 'Run', 'analyse_run', 'compare_theory', 'estimated_s
            'NoiseEstimate', 'NominalNoise', 'PairCorrelation', 'Comparison', 'Models',
            'ModelComparison', 'Distance', 'TimeToEps', 'TimesToEps', 'Assumptions',
            'Assumption', 'A3Assumption', 'DelayAssumption', 'LinkAssumption',
-           'NoiseAssumption', 'StepAssumption']
+           'NoiseAssumption', 'StepAssumption', 'Tuning', 'Segment', 'SegmentModel',
+           'LateSwitch']

@@ -2,7 +2,8 @@
 
 ``write_report(result, out)`` writes, under ``out``:
 
-- ``trajectories.png``: the loads x_t^i with T(eps) (printed and protocol variants) marked;
+- ``trajectories.png``: the loads x_t^i with T(eps) (printed and protocol variants) marked,
+  and a vertical line at the start of each segment (a RunTuning's from_tick) naming the change;
 - ``averaged.png``: measured against the averaged model (nominal and estimated scenario),
   and ||x_t - xbar(tau_t)||^2;
 - ``err.png``: Err(t) on a log scale; ``max_dev.png``: |D(t)|;
@@ -10,7 +11,8 @@
 - ``delays.png``: the observed delay histogram against the nominal p_k, and the network
   latency;
 - ``report.md`` and ``report.html`` (self-contained: images base64-embedded) with the table
-  of predicted against measured figures; ``numbers.json`` with every number.
+  of predicted against measured figures and the table of the segments (the run split at its
+  run-wide parameter changes, each against its own model); ``numbers.json`` with every number.
 
 ``write_comparison(a, b, out)`` puts two runs side by side (overlaid plots and a table).
 """
@@ -31,7 +33,9 @@ from lb_consensus.analysis.compare import Comparison
 from lb_consensus.analysis.estimates import Estimates
 from lb_consensus.analysis.ledger import FINDINGS, JobLedger, WorkLedger
 from lb_consensus.analysis.metrics import Metrics
-from lb_consensus.analysis.summary import AnalysisResult
+from lb_consensus.analysis.run import Tuning
+from lb_consensus.analysis.segments import Segment
+from lb_consensus.analysis.summary import AnalysisResult, segment_label, switch_text
 
 __all__ = ['Numbers', 'NumbersMetrics', 'RunSummary', 'TableRow', 'numbers', 'run_summary',
            'write_report', 'write_comparison', 'to_json', 'PLOTS']
@@ -82,6 +86,7 @@ class RunSummary(TypedDict):
     missing_per_agent: list[int]
     duplicate_loads: int
     warnings: list[str]
+    tunings: list[Tuning]  # the RunTunings of the bag, by from_tick ([] for an older bag)
 
 
 class TableRow(TypedDict):
@@ -101,7 +106,8 @@ class NumbersMetrics(TypedDict):
 class Numbers(TypedDict):
     """Every number of the analysis (numbers.json, ``lb-analyze --json``).
 
-    ``ledger``, ``estimates`` and ``compare`` are the JSON of the AnalysisResult's parts
+    ``ledger``, ``estimates``, ``compare`` and ``segments`` are the JSON of the
+    AnalysisResult's parts
     (:func:`to_json`: arrays and the theory report dropped, non-finite floats None).
     """
 
@@ -111,6 +117,7 @@ class Numbers(TypedDict):
     ledger: dict[str, Any]
     estimates: dict[str, Any]
     compare: dict[str, Any]
+    segments: list[dict[str, Any]]  # AnalysisResult segments as JSON (one without tunings)
 
 
 def run_summary(result: AnalysisResult) -> RunSummary:
@@ -120,7 +127,8 @@ def run_summary(result: AnalysisResult) -> RunSummary:
             'agents': run.n, 'ticks': run.ticks, 'tick_period_s': run.tick_period,
             'messages': run.message_count, 'missing_agent_ticks': run.missing_ticks,
             'missing_per_agent': run.missing_per_agent,
-            'duplicate_loads': run.duplicate_loads, 'warnings': list(run.warnings)}
+            'duplicate_loads': run.duplicate_loads, 'warnings': list(run.warnings),
+            'tunings': list(run.tunings)}
 
 
 def numbers(result: AnalysisResult) -> Numbers:
@@ -133,7 +141,7 @@ def numbers(result: AnalysisResult) -> Numbers:
         'metrics': {'final': met['final'], 'makespan': met['makespan'],
                     'sojourn': met['sojourn']},
         'ledger': result['ledger'], 'estimates': result['estimates'],
-        'compare': result['compare'],
+        'compare': result['compare'], 'segments': result['segments'],
     })
     return out
 
@@ -193,10 +201,32 @@ def _plot_trajectories(plt: Any, result: AnalysisResult) -> Any:
     ax.plot(t, met['xbar'], 'k', lw=0.8, alpha=0.6, label='x̄_t = Σq / Σp')
     for tick, color, ls, label in _t_marks(result):
         ax.axvline(tick, color=color, ls=ls, lw=1, label=label)
+    for seg, label in _segment_marks(result['segments']):
+        ax.axvline(seg['start_tick'], color='tab:purple', ls='-', lw=1.4, alpha=0.8)
+        ax.annotate(label, (seg['start_tick'], 1.0), xycoords=('data', 'axes fraction'),
+                    xytext=(3, -3), textcoords='offset points', rotation=90, va='top',
+                    fontsize=7, color='tab:purple')
     ax.set(xlabel='tick t', ylabel='load x = q / p (ticks)',
            title=f'{run.scenario.name} ({run.mode} mode): measured loads, T(ε) marked')
     ax.legend(fontsize=7, ncol=2)
     return fig
+
+
+def _segment_marks(segs: list[Segment]) -> list[tuple[Segment, str]]:
+    """Each segment after the first, labelled with what changed at its start tick."""
+    marks = []
+    for prev, seg in zip(segs, segs[1:]):
+        values = {'α': (prev['step_size'], seg['step_size']),
+                  'fault_drop': (prev['fault_drop'], seg['fault_drop']),
+                  'fault_duplicate': (prev['fault_duplicate'], seg['fault_duplicate'])}
+        words = [f'{name} {old:g}→{new:g}' for name, (old, new) in values.items()
+                 if old != new]
+        if 'redistribution' in seg['changed']:
+            words.append(f'redistribution {"on" if seg["redistribution"] else "off"}')
+        if not words:  # a decreasing step made constant at the value it had
+            words = [f'{name} {seg["step_kind"]}' for name in seg['changed']]
+        marks.append((seg, f't={seg["start_tick"]}: ' + ', '.join(words)))
+    return marks
 
 
 def _plot_averaged(plt: Any, result: AnalysisResult) -> Any:
@@ -340,6 +370,8 @@ def _sections(result: AnalysisResult) -> list[tuple[str, str]]:
         secs.append(('Job ledger', _job_ledger_section(led, result['metrics'])))
     else:
         secs.append(('Work ledger (fluid mode)', _work_ledger_section(led)))
+    secs.append(('Segments (run-wide parameter changes)',
+                 _segments_section(result['segments'], result['compare']['eps'])))
     secs.append(('Estimates from the bag', _estimates_section(result['estimates'])))
     secs.append(('Assumptions and the averaged model', _assumptions_section(result['compare'])))
     return secs
@@ -392,6 +424,39 @@ def _work_ledger_section(led: WorkLedger) -> str:
         f'- work created by the protocol: {led["created_work"]:.3f} (sum of the '
         f'controls {led["sum_of_controls"]:.3f}, clipping at 0: '
         f'{led["clipped_work"]:.3f})'])
+
+
+def _segments_section(segs: list[Segment], eps: list[float]) -> str:
+    """The segments table: parameters, the switch, distances and T(eps) against the model."""
+    rows = []
+    for seg in segs:
+        d = seg['model']['distance']
+        u = seg['unchanged_model']['distance'] if seg['unchanged_model'] is not None else None
+        sc = seg['step_condition']
+        times = '; '.join(
+            f'{e:g}: {_t(seg["measured_time_to_eps"][str(e)])} / '
+            f'{_t(seg["model"]["time_to_eps"][str(e)])}' for e in eps)
+        rows.append((
+            seg['index'], f'{seg["start_tick"]}-{seg["last_tick"]}', segment_label(seg),
+            {True: 'holds', False: 'VIOLATED', None: 'n/a'}[sc['holds']]
+            + (f' (< {sc["bound"]:.4g})' if sc['bound'] is not None else ''),
+            f'{seg["spread_start"]:.4g} → {seg["spread_end"]:.4g}',
+            f'{d["max"]:.4g} / {d["final"]:.4g}' if d is not None
+            else f'- ({seg["model"]["error"]})',
+            f'{u["max"]:.4g} / {u["final"]:.4g}' if u is not None else '-',
+            times, switch_text(seg)))
+    head = ('#', 'ticks', 'parameters', 'step condition', 'spread start → end',
+            'max / final ‖x − model‖²', 'same, unchanged parameters',
+            'T(ε) from start: measured / model', 'switch')
+    notes = ['', f'- {len(segs)} segment{"s" if len(segs) != 1 else ""}; the model of each '
+             'starts from the loads measured at its first tick (the averaged model, discrete, '
+             'protocol variant, of the segment\'s step; alpha = 0 with redistribution off)']
+    notes += [f'- segment {s["index"]}: {s["source"]}' for s in segs]
+    return _md_table(rows, head) + '\n' + '\n'.join(notes)
+
+
+def _t(v: int | None) -> str:
+    return '-' if v is None else str(v)
 
 
 def _estimates_section(est: Estimates) -> str:

@@ -1,4 +1,12 @@
-"""A recorded run read back from its bag: arrays per tick and agent, the scenario."""
+"""A recorded run read back from its bag: arrays per tick and agent, the scenario.
+
+Besides the per-tick arrays, a run holds what its bag says about run-wide changes: the
+``RunTuning`` messages of ``lb/tuning`` (``Run.tunings``: one :class:`Tuning` per sequence,
+sorted by ``from_tick``) and the ``NodeParameters`` of ``lb/parameters``
+(``Run.parameters``: node -> the newest parameters file text; ``Run.initial_parameters``:
+the first). A bag without these topics (recorded before they existed) has none of them and
+loads exactly as before.
+"""
 
 
 from __future__ import annotations
@@ -17,7 +25,8 @@ from lb_consensus import bags
 from lb_consensus.core import workload
 from lb_consensus.core.scenario import MODES, parse_scenario, Scenario, ScenarioError
 
-__all__ = ['AnalysisError', 'ArrivedJobs', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES', 'load_run']
+__all__ = ['AnalysisError', 'ArrivedJobs', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES', 'Tuning',
+           'load_run']
 
 PKG = bags.INTERFACE_PACKAGE + '/msg/'
 
@@ -46,6 +55,18 @@ class ArrivedJobs(TypedDict):
     acks_inferred: np.ndarray  # rows of Run.arrivals applied without an ArrivalAck in the bag
     initial: np.ndarray        # (J,) bool: an initial job
 
+
+class Tuning(TypedDict):
+    """A RunTuning of the bag: a run-wide change from ``from_tick`` on (None: unchanged)."""
+
+    sequence: int  # 1, 2, ... per run (a copy of a sequence the recorder got twice is dropped)
+    from_tick: int  # the first tick whose step uses the new values
+    step_size: float | None  # the new constant step alpha; None: unchanged (or not valid)
+    redistribution: bool | None  # the protocol on (True) or off (False); None: unchanged
+    fault_drop: float | None  # the new injected loss probability; None: unchanged
+    fault_duplicate: float | None  # the new injected duplication probability; None: unchanged
+    requested_by: str  # who asked (a parameter client's node, or 'run_coordinator')
+    stamp_ns: int  # its header.stamp (ns)
 
 
 @dataclass
@@ -80,6 +101,9 @@ class Run:
     topics: dict[str, int]
     warnings: list[str] = field(default_factory=list)
     reindexed: str = ''
+    tunings: tuple[Tuning, ...] = ()  # the RunTunings, by from_tick then sequence
+    parameters: dict[str, str] = field(default_factory=dict)  # node -> newest parameters_yaml
+    initial_parameters: dict[str, str] = field(default_factory=dict)  # node -> the first one
 
     @property
     def missing_ticks(self) -> int:
@@ -181,7 +205,9 @@ def load_run(path: str | Path) -> Run:
         transfer_jobs=_np(dec.transfer_jobs), acks=_np(dec.acks),
         completions=_np(dec.completions), delays=_np(dec.delays),
         control_count=dec.control_count, message_count=dec.count,
-        topics={t: i.count for t, i in lb_topics.items()}, warnings=warnings, reindexed=note)
+        topics={t: i.count for t, i in lb_topics.items()}, warnings=warnings, reindexed=note,
+        tunings=_tunings(dec, T, warnings), parameters=dict(dec.parameters),
+        initial_parameters=dict(dec.initial_parameters))
 
 
 def _bag_info(path: Path) -> bags.BagInfo:
@@ -229,6 +255,11 @@ class _Control(NamedTuple):
     start_ns: int
 
 
+# a RunTuning as sent: sequence, from_tick, step_size, redistribution, fault_drop,
+# fault_duplicate, requested_by, stamp_ns
+_RawTuning = tuple[int, int, float, int, float, float, str, int]
+
+
 class _Decoder:
     """The bag's messages reduced to numbers in ``array.array`` buffers (no message is kept).
 
@@ -256,6 +287,12 @@ class _Decoder:
         self.delays = _arrays({'agent': 'q', 'tick': 'q', 'neighbor': 'q', 'delay': 'q'})
         self.control: _Control | None = None
         self.control_count = 0
+        # RunTuning per sequence (the first copy): (sequence, from_tick, step_size,
+        # redistribution, fault_drop, fault_duplicate, requested_by, stamp_ns) as sent
+        self.tunings: dict[int, _RawTuning] = {}
+        self.tuning_conflicts = 0  # copies of a sequence with another from_tick
+        self.parameters: dict[str, str] = {}  # node -> newest parameters_yaml
+        self.initial_parameters: dict[str, str] = {}  # node -> first parameters_yaml
         self.count = 0          # every message read, duplicates included
         self._load_append = [self.loads[f].append for f in LOAD_FIELDS]
         self._seen_batches: set[int] = set()
@@ -369,6 +406,21 @@ class _Decoder:
                         ('job_count', m.job_count)):
             self.arrival_acks[name].append(v)
 
+    def run_tuning(self, m: Any, timestamp: int) -> None:
+        seq = int(m.sequence)
+        if seq in self.tunings:
+            if self.tunings[seq][1] != int(m.from_tick):
+                self.tuning_conflicts += 1
+            return
+        self.tunings[seq] = (seq, int(m.from_tick), float(m.step_size), int(m.redistribution),
+                             float(m.fault_drop), float(m.fault_duplicate),
+                             str(m.requested_by), _stamp(m.header))
+
+    def node_parameters(self, m: Any, timestamp: int) -> None:
+        node, text = str(m.node), str(m.parameters_yaml)
+        self.initial_parameters.setdefault(node, text)
+        self.parameters[node] = text  # the bag is read in timestamp order: the newest wins
+
     def run_control(self, m: Any, timestamp: int) -> None:
         self.control_count += 1
         if self.control is None:
@@ -388,6 +440,8 @@ _DECODERS: dict[str, Callable[[_Decoder, Any, int], None]] = {
     'JobArrivals': _Decoder.job_arrivals,
     'ArrivalAck': _Decoder.arrival_ack,
     'RunControl': _Decoder.run_control,
+    'RunTuning': _Decoder.run_tuning,
+    'NodeParameters': _Decoder.node_parameters,
 }
 
 
@@ -492,6 +546,47 @@ def _load_grid(path: Path, L: dict[str, np.ndarray], n: int,
         warnings.append(f'{missing} of {T * n} agent-ticks have no LoadStamped in the bag '
                         f'(agent {worst}: {int(per[worst])}); metrics carry the last value')
     return grid
+
+
+def _tunings(dec: _Decoder, T: int, warnings: list[str]) -> tuple[Tuning, ...]:
+    """The RunTunings as :class:`Tuning` records by (from_tick, sequence); a value out of its
+    range is taken as unchanged (None) with a warning, and a tuning from beyond the bag's last
+    tick is kept with a warning (no segment starts there)."""
+    if dec.tuning_conflicts:
+        warnings.append(f'{dec.tuning_conflicts} RunTuning copies name another from_tick than '
+                        'the first message of their sequence: the first is used')
+    out = [_tuning(raw, warnings) for raw in dec.tunings.values()]
+    for u in out:
+        if u['from_tick'] >= T:
+            warnings.append(f'RunTuning {u["sequence"]} from tick {u["from_tick"]}: after the '
+                            f'last tick of the bag ({T - 1}), no segment starts there')
+    return tuple(sorted(out, key=lambda u: (u['from_tick'], u['sequence'])))
+
+
+def _tuning(raw: _RawTuning, warnings: list[str]) -> Tuning:
+    """One RunTuning as sent (NaN / -1: unchanged) as a Tuning (None: unchanged)."""
+    seq, tick, step, redis, drop, dup, who, stamp = raw
+    bad: list[str] = []
+    step_size: float | None = None
+    if not math.isnan(step):
+        if math.isfinite(step) and step > 0:
+            step_size = step
+        else:
+            bad.append(f'step_size {step!r} (expected a number > 0)')
+    if redis not in (-1, 0, 1):
+        bad.append(f'redistribution {redis} (expected -1, 0 or 1)')
+    faults: list[float | None] = []
+    for name, v in (('fault_drop', drop), ('fault_duplicate', dup)):
+        ok = math.isnan(v) or 0.0 <= v < 1.0
+        if not ok:
+            bad.append(f'{name} {v!r} (expected a probability in [0, 1))')
+        faults.append(None if math.isnan(v) or not ok else v)
+    if bad:
+        warnings.append(f'RunTuning {seq}: {", ".join(bad)} ignored (taken as unchanged)')
+    return {'sequence': seq, 'from_tick': tick, 'step_size': step_size,
+            'redistribution': None if redis not in (0, 1) else bool(redis),
+            'fault_drop': faults[0], 'fault_duplicate': faults[1], 'requested_by': who,
+            'stamp_ns': stamp}
 
 
 def _topology_ticks(topo_ticks: array, T: int, warnings: list[str]) -> np.ndarray:

@@ -11,8 +11,10 @@ from lb_consensus.analysis.estimates import Estimates, estimates
 from lb_consensus.analysis.ledger import Ledger, ledger
 from lb_consensus.analysis.metrics import Metrics, metrics
 from lb_consensus.analysis.run import Run
+from lb_consensus.analysis.segments import Segment, SegmentModel, segments
 
-__all__ = ['AnalysisResult', 'analyse_run', 'summary_rows']
+__all__ = ['AnalysisResult', 'analyse_run', 'segment_label', 'segment_rows', 'summary_rows',
+           'switch_text']
 
 _VARIANTS: tuple[Literal['printed', 'protocol'], ...] = ('printed', 'protocol')
 
@@ -25,6 +27,7 @@ class AnalysisResult(TypedDict):
     ledger: Ledger  # jobs mode: JobLedger; paper mode: WorkLedger (see 'kind')
     estimates: Estimates  # delays, links, noise and latency the bag shows
     compare: Comparison  # the run against the averaged models and the paper's T(eps)
+    segments: list[Segment]  # the run split at its RunTunings (one segment without any)
 
 
 # -- everything ---------------------------------------------------------------------------
@@ -35,7 +38,8 @@ def analyse_run(run: Run, eps: tuple[float, ...] = (0.1, 1.0)) -> AnalysisResult
     led = ledger(run)
     est = estimates(run)
     cmp = compare_theory(run, met, est, eps)
-    return {'run': run, 'metrics': met, 'ledger': led, 'estimates': est, 'compare': cmp}
+    return {'run': run, 'metrics': met, 'ledger': led, 'estimates': est, 'compare': cmp,
+            'segments': segments(run, met, eps)}
 
 
 def summary_rows(result: AnalysisResult) -> list[tuple[str, str, str]]:
@@ -106,7 +110,59 @@ def summary_rows(result: AnalysisResult) -> list[tuple[str, str, str]]:
                  is not None else f'not reached in {run.ticks} ticks'))
     rows.append(('inside the paper\'s assumptions', '-',
                  'yes' if cmp['assumptions']['inside'] else 'no'))
+    return rows + segment_rows(result['segments'], run.ticks)
+
+
+def segment_label(seg: Segment) -> str:
+    """A segment's parameters in a few words: 'alpha 0.2, redistribution on[, drop 0.1]'."""
+    faults = ''.join(f', {name} {v:g}' for name, v in
+                     (('drop', seg['fault_drop']), ('duplicate', seg['fault_duplicate'])) if v)
+    return (f'alpha {seg["step_size"]:g}'
+            + (' (decreasing)' if seg['step_kind'] == 'decreasing' else '')
+            + f', redistribution {"on" if seg["redistribution"] else "off"}{faults}')
+
+
+def switch_text(seg: Segment) -> str:
+    """Whether every agent switched at the segment's start tick, in words."""
+    if seg['index'] == 0:
+        return 'start of the run'
+    late = ', '.join(f'{x["agent"]} (from {x["switched_at"]})' if x['switched_at'] is not None
+                     else f'{x["agent"]} (not within the segment)' for x in seg['switched_late'])
+    unknown = ', '.join(str(i) for i in seg['switch_unverified'])
+    parts = ([f'LATE: {_agents(seg["switched_late"])} {late}'] if late else []) + \
+        ([f'not in the bag: {_agents(seg["switch_unverified"])} {unknown}'] if unknown else [])
+    return '; '.join(parts) or f'all agents switched at tick {seg["start_tick"]}'
+
+
+def _agents(items: list[Any]) -> str:
+    return 'agent' if len(items) == 1 else 'agents'
+
+
+def segment_rows(segs: list[Segment], ticks: int) -> list[tuple[str, str, str]]:
+    """The table's rows of each segment (none for a run of one segment: no change)."""
+    if len(segs) < 2:
+        return []
+    rows: list[tuple[str, str, str]] = []
+    for seg in segs:
+        k, a = seg['index'], seg['start_tick']
+        rows.append((f'segment {k}: ticks {a}-{seg["last_tick"]}, {segment_label(seg)}',
+                     f'switch at tick {a}' if k else '-', switch_text(seg)))
+        unchanged = seg['unchanged_model']
+        rows.append((f'segment {k}: max / final ||x_t - model||^2'
+                     + (' (own; unchanged)' if k else ''),
+                     'O(alpha)', _max_final(seg['model'])
+                     + (f'; {_max_final(unchanged)}' if unchanged is not None else '')))
+        for e, meas in seg['measured_time_to_eps'].items():
+            model_t = seg['model']['time_to_eps'].get(e)
+            rows.append((f'segment {k}: T({float(e):g}) from tick {a} (model), ticks',
+                         _f(model_t, 'd') if model_t is not None else 'not in the segment',
+                         str(meas) if meas is not None else 'not in the segment'))
     return rows
+
+
+def _max_final(model: SegmentModel) -> str:
+    d = model['distance']
+    return f'{d["max"]:.4g} / {d["final"]:.4g}' if d is not None else f'- ({model["error"]})'
 
 
 def _f(v: Any, spec: str) -> str:

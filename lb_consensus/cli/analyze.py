@@ -6,9 +6,12 @@
 Writes plots, report.md, report.html (self-contained) and numbers.json into ``--out``
 (default: ``<bag>/../<bagname>_analysis``, or ``runs/analysis/<bagname>`` when that is not
 writable). Without ``--json`` it prints a short table of predicted against measured figures
-and the report's path; with ``--json`` the numbers go to stdout. Bad input (a missing,
-empty, foreign bag, a bag without scenario) is one line ``lb-analyze: ...`` on stderr and
-exit status 2; a bag whose recorder was killed is reindexed with a warning.
+and the report's path; with ``--json`` the numbers go to stdout. A run whose parameters were
+changed during the run (RunTuning on ``lb/tuning``) is split at each change into segments,
+each against the averaged model of its own parameters (``segments`` in the JSON, a table in
+the report, a line per change on the trajectory plot; the table's ``segment k`` rows). Bad
+input (a missing, empty, foreign bag, a bag without scenario) is one line ``lb-analyze: ...``
+on stderr and exit status 2; a bag whose recorder was killed is reindexed with a warning.
 """
 
 from __future__ import annotations
