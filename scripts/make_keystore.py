@@ -21,7 +21,8 @@ Usage:
 
 The keystore (CA and governance) is made if it does not exist; each ``--enclave`` is added
 (an existing enclave is made again). Permissions: by default an enclave may publish and
-subscribe ``rt/lb/*``, ``rq/*``, ``rr/*``, ``rt/rosout``, ``rt/parameter_events`` and
+subscribe ``rt/lb/*``, ``rq/*``, ``rr/*``, ``rt/rosout``, ``rt/parameter_events``,
+``rt/diagnostics`` and
 ``ros_discovery_info`` (the rmw's graph topic). With ``--agent ID`` the enclave is one
 agent's: it may publish only its own ``lb/agent_ID/{load,delay,completed}`` and the
 transfer/ack/request topics of other agents, and subscribe its own inboxes and every load
@@ -49,7 +50,8 @@ CA_NAME = 'lb_consensus keystore CA'
 CURVE = 'prime256v1'
 
 # topics every ROS node of the system uses besides its own (rclpy creates them per node)
-ROS_COMMON = ['rt/rosout', 'rt/parameter_events', 'rq/*', 'rr/*', 'ros_discovery_info']
+ROS_COMMON = ['rt/rosout', 'rt/parameter_events', 'rt/diagnostics', 'rq/*', 'rr/*',
+              'ros_discovery_info']
 
 
 class KeystoreError(Exception):
@@ -162,10 +164,10 @@ def topic_rules(agent: int | None, neighbors: list[int] | None = None
     publish = [f'{own}/load', f'{own}/delay', f'{own}/completed',
                *[f'{o}/{box}' for o in others for box in ('transfer', 'transfer_ack',
                                                            'request')],
-               'rt/lb/arrival_ack', *ROS_COMMON]
+               'rt/lb/arrival_ack', 'rt/lb/parameters', *ROS_COMMON]
     subscribe = [*[f'{o}/load' for o in others], f'{own}/transfer', f'{own}/transfer_ack',
                  f'{own}/request', f'{own}/arrivals', 'rt/lb/topology', 'rt/lb/control',
-                 *ROS_COMMON]
+                 'rt/lb/tuning', *ROS_COMMON]
     return publish, subscribe
 
 

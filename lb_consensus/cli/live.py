@@ -163,6 +163,15 @@ class LiveView:
             self._sub = node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
                                                  self.receive, DIAGNOSTICS_QOS)
 
+    def writers(self) -> tuple[int, int]:
+        """(writers on /diagnostics in the graph, writers this view's reader has matched);
+        (0, 0) without a node."""
+        if self._sub is None:
+            return 0, 0
+        from lb_consensus.nodes.topics import DIAGNOSTICS_TOPIC
+
+        return self._node.count_publishers(DIAGNOSTICS_TOPIC), self._sub.get_publisher_count()
+
     def receive(self, array: Any, now: float | None = None) -> None:
         """Take a DiagnosticArray (received at ``now``): its statuses of our agents."""
         now = self.clock() if now is None else now

@@ -33,8 +33,9 @@ from lb_consensus.cli.live import LiveView, render
 __all__ = ['main']
 
 PROG = 'lb-top'
-# after the first agent is heard, --once listens this long more: every agent's process
-# publishes once a second, so all of them are heard (and most have two samples for flows)
+# --once prints when nothing new was heard for this long: every /diagnostics writer in the
+# graph matched and no new agent (each process publishes once a second; on a busy machine
+# discovery of the writers takes longer than that)
 SETTLE_S = 1.5
 STREAM_WIDTH = 120  # the width of a screen not on a terminal (unless COLUMNS says)
 HIDE_CURSOR, SHOW_CURSOR = '\x1b[?25l', '\x1b[?25h'
@@ -129,10 +130,26 @@ def _once(ros: _Ros, args: argparse.Namespace) -> int:
         print(f'{PROG}: no lb_consensus agent{where} on /diagnostics in domain {ros.domain} '
               f'within {args.timeout:g} s', file=sys.stderr)
         return 1
-    ros.spin_until(time.monotonic() + SETTLE_S, lambda: False)
+    _settle(ros, time.monotonic() + args.timeout)
     width = shutil.get_terminal_size((STREAM_WIDTH, 24)).columns
     print('\n'.join(render(ros.view, width=width, domain=ros.domain)), flush=True)
     return 0
+
+
+def _settle(ros: _Ros, deadline: float) -> None:
+    """Listen until every /diagnostics writer is matched and nothing new came for SETTLE_S
+    (or the deadline): what the screen shows is then every agent there is."""
+    seen = None
+    quiet_from = time.monotonic()
+
+    def settled() -> bool:
+        nonlocal seen, quiet_from
+        graph, matched = ros.view.writers()
+        now_seen = (graph, matched, len(ros.view.agents()))
+        if now_seen != seen:
+            seen, quiet_from = now_seen, time.monotonic()
+        return matched >= graph and time.monotonic() - quiet_from >= SETTLE_S
+    ros.spin_until(deadline, settled)
 
 
 def _stream(ros: _Ros, interval: float) -> int:

@@ -87,6 +87,8 @@ def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):
             recorder.counts
         t1 = time.time_ns()
         counts = recorder.close()
+        # and the parameters in effect of the recorder itself (lb/parameters)
+        assert counts.pop('/lb/parameters', 0) >= 1
         assert counts == {t: len(v) for t, v in sent.items()}
         assert '/other/note' not in recorder.recorded_topics
     finally:
@@ -96,7 +98,7 @@ def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):
 
     assert bags.is_complete(bag)
     got = bags.read_bag(bag)
-    assert set(got) == set(sent)
+    assert set(got) == set(sent) | {'/lb/parameters'}
     for topic, items in sent.items():
         assert [as_plain(m.msg) for m in got[topic]] == [as_plain(m) for m in items], topic
     for topic in pubs:
@@ -126,12 +128,13 @@ def test_recorder_ignores_foreign_types(ros_context, tmp_path):
         node.create_publisher(geometry.Point, 'lb/test/point', CONTROL_QOS)
         assert spin_until(executor, lambda: '/lb/test/point' in recorder.ignored, timeout=60.0)
         assert 'geometry_msgs/msg/Point' in recorder.ignored['/lb/test/point']
-        assert recorder.recorded_topics == {}
+        assert set(recorder.recorded_topics) <= {'/lb/parameters'}  # its own parameters
     finally:
         executor.shutdown()
         recorder.destroy_node()  # closes the bag
         node.destroy_node()
-    assert bags.is_complete(tmp_path / 'bag') and bags.read_bag(tmp_path / 'bag') == {}
+    assert bags.is_complete(tmp_path / 'bag')
+    assert set(bags.read_bag(tmp_path / 'bag')) <= {'/lb/parameters'}
 
 
 def _publish_loads(executor, pub, ticks, period: float) -> None:
@@ -201,11 +204,12 @@ def test_recorder_process_killed_keeps_what_it_flushed(ros_context, ros_env, tmp
 
     assert not bags.is_complete(bag)
     report = bags.reindex(bag)
-    got = bags.read_bag(bag)[topic]
+    data = bags.read_bag(bag)
+    got = data[topic]
     ticks = [m.msg.tick for m in got]
     # Nothing before the last flush is lost; the unflushed tail may be, the order is kept.
     assert ticks == list(range(len(ticks))) and flushed <= len(ticks) <= flushed + 100
-    assert report.messages == len(ticks)
+    assert report.messages == len(ticks) + len(data.get('/lb/parameters', []))
 
 
 def test_recorder_process_closes_the_bag_on_sigint(ros_context, ros_env, tmp_path):
@@ -217,7 +221,8 @@ def test_recorder_process_closes_the_bag_on_sigint(ros_context, ros_env, tmp_pat
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
-    assert f'to {bag}' in out and f'/{load_topic(0)}: 50' in out, out
+    said = out + err  # the recorder's status goes through the ROS logger (stderr)
+    assert f'to {bag}' in said and f'/{load_topic(0)}: 50' in said, said
     assert bags.is_complete(bag)  # no flush happened: close wrote everything
     assert [m.msg.tick for m in bags.read_bag(bag)['/' + load_topic(0)]] == list(range(50))
 

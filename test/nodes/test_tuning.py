@@ -7,6 +7,8 @@ from __future__ import annotations
 from collections import defaultdict
 import math
 import subprocess
+import threading
+import time
 
 import pytest
 
@@ -17,8 +19,6 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from lb_consensus_msgs.msg import RunControl, RunTuning  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
 
 from lb_consensus.nodes import topics  # noqa: E402
@@ -27,13 +27,13 @@ from lb_consensus.nodes.qos import RUN_CONTROL_QOS, TUNING_QOS  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(400)]
 TICK = 0.1
-TICKS = 150
+TICKS = 250
 NEW_STEP = 0.05  # six_node.yaml: alpha = 0.1
 
 
 class _Watcher:
-    """A plain rclpy node: /diagnostics (default QoS, as any ROS tool), lb/control, and a
-    parameter client of the run coordinator."""
+    """A plain rclpy node: /diagnostics (default QoS, as any ROS tool), lb/control and
+    lb/tuning."""
 
     def __init__(self, context) -> None:
         self.node = Node('watcher', context=context)
@@ -48,7 +48,6 @@ class _Watcher:
         self.tunings: list[RunTuning] = []
         self.node.create_subscription(RunTuning, topics.TUNING_TOPIC, self.tunings.append,
                                       TUNING_QOS)
-        self.coordinator = AsyncParameterClient(self.node, '/run_coordinator')
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for s in msg.status:
@@ -59,15 +58,31 @@ class _Watcher:
         return math.floor((self.node.get_clock().now().nanoseconds - stamp_to_ns(c.start_time))
                           / 1e9 / c.tick_period)
 
-    def set_atomically(self, **values):
-        future = self.coordinator.set_parameters_atomically(
-            [Parameter(k, value=v) for k, v in values.items()])
-        assert spin_until(self.executor, future.done, 60.0)
-        return future.result().result
+    def start(self) -> None:
+        """Spin in a thread of its own: it hears everything while the test waits on the
+        processes (a reader queue would overflow otherwise)."""
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
 
     def close(self) -> None:
         self.executor.shutdown()
+        self.thread.join(timeout=30)
         self.node.destroy_node()
+
+
+def _wait(predicate, timeout: float) -> bool:
+    """Until ``predicate()`` holds (the watcher spins by itself), or ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return bool(predicate())
+
+
+def _lb_param(env, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(VENV_BIN / 'lb-param'), *args, '--timeout', '30'], env=env,
+                          capture_output=True, text=True, timeout=120)
 
 
 def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_context, ros_env,
@@ -80,21 +95,36 @@ def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_conte
          str(TICKS * TICK), '--tick-period', str(TICK), '--bag', str(bag)],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     watcher = _Watcher(ros_context)
+    watcher.start()
     try:
-        assert spin_until(watcher.executor, lambda: watcher.control, 180.0), 'no RunControl'
-        assert spin_until(watcher.executor, watcher.coordinator.services_are_ready, 60.0)
-        # a tick that is gone: refused, with the reason, and nothing published
-        late = watcher.set_atomically(tune_at_tick=1, step_size=NEW_STEP)
-        assert not late.successful and 'too early' in late.reason, late.reason
-        # a named tick ahead (a slow machine gets a later one: the test needs no speed)
-        at = max(watcher.tick_now() + 25, 40)
-        result = watcher.set_atomically(tune_at_tick=at, step_size=NEW_STEP)
-        assert result.successful, result.reason
-        # what the agents get: the RunTuning on lb/tuning (rclpy drops a success's reason)
-        assert spin_until(watcher.executor, lambda: watcher.tunings, 30.0)
+        assert _wait(lambda: watcher.control, 180.0), 'no RunControl'
+        # lb-param, the user's command: a start-up parameter is read-only, a tick that is
+        # gone is refused, both with the reason and nothing published
+        ro = _lb_param(ros_env, 'set', '/run_coordinator', 'ticks', '5')
+        assert ro.returncode == 1 and 'read-only' in ro.stderr, ro.stderr
+        late = _lb_param(ros_env, 'tune', '--at-tick', '1', f'step_size={NEW_STEP}')
+        assert late.returncode == 1 and 'too early' in late.stderr, late.stderr
+        # a named tick ahead (a slow machine gets a later one: the test needs no speed; a
+        # tick that has come too close by the time lb-param is connected is asked again)
+        for ahead in (40, 80, 160):
+            at = max(watcher.tick_now() + ahead, 50)
+            tune = _lb_param(ros_env, 'tune', '--at-tick', str(at), f'step_size={NEW_STEP}')
+            if 'too early' not in tune.stderr:
+                break
+        assert tune.returncode == 0, tune.stdout + tune.stderr
+        assert f'from tick {at} (RunTuning 1)' in tune.stdout, tune.stdout
+        # what the agents get: the RunTuning on lb/tuning, also heard by a plain subscriber
+        assert _wait(lambda: watcher.tunings, 30.0)
         assert (watcher.tunings[0].sequence, watcher.tunings[0].from_tick) == (1, at)
+        # lb-top sees the live run: a row per agent
+        top = subprocess.run([str(VENV_BIN / 'lb-top'), '--once', '--timeout', '60'],
+                             env=ros_env, capture_output=True, text=True, timeout=120)
+        assert top.returncode == 0, top.stderr
+        rows = [ln.split() for ln in top.stdout.splitlines() if ln.split()[:1] and
+                ln.split()[0].isdigit()]
+        assert sorted(int(r[0]) for r in rows) == list(range(6)), top.stdout
+        (tmp_path / 'lb-top.txt').write_text(top.stdout)
         out, _ = launch.communicate(timeout=300)
-        spin_until(watcher.executor, lambda: False, 0.5)  # the last statuses
     finally:
         if launch.poll() is None:
             launch.kill()
@@ -113,6 +143,16 @@ def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_conte
         steps = {m.msg.tick: m.msg.step_size for m in data[f'/lb/agent_{i}/load']}
         assert all(steps[t] == pytest.approx(0.1) for t in range(1, at + 1)), (i, steps)
         assert all(steps[t] == pytest.approx(NEW_STEP) for t in range(at + 1, TICKS)), (i, steps)
+    # lb-analyze splits the run at the change: each segment against its own model
+    from lb_consensus import analysis
+
+    result = analysis.analyse_run(analysis.load_run(bag))
+    segs = result['segments']
+    assert [(g['start_tick'], g['step_size']) for g in segs] == [(0, 0.1), (at, NEW_STEP)]
+    assert segs[1]['changed'] == ['step_size'] and segs[1]['switched_late'] == []
+    assert segs[1]['switch_unverified'] == []
+    own, other = segs[1]['model']['distance'], segs[1]['unchanged_model']['distance']
+    assert own is not None and other is not None and own['max'] < other['max'], (own, other)
     params = {m.msg.node for m in data['/lb/parameters']}
     assert {f'/load_agent_{i}' for i in range(6)} | {'/run_coordinator',
                                                       '/bag_recorder'} <= params, params
