@@ -106,12 +106,21 @@ class _Ros:
         self.domain = self.context.get_domain_id()
 
     def spin_until(self, deadline: float, stop: Callable[[], bool]) -> bool:
-        """Take what arrives until ``stop()`` (True) or the monotonic ``deadline`` (False)."""
+        """Take what arrives until ``stop()`` (True) or the monotonic ``deadline`` (False).
+        Ctrl-C is a KeyboardInterrupt also when rclpy's signal handler took the SIGINT and
+        shut the context down instead (which one runs depends on where the signal lands)."""
+        from rclpy.executors import ExternalShutdownException
+
         while not stop():
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
-            self.executor.spin_once(timeout_sec=min(0.05, left))
+            if not self.context.ok():
+                raise KeyboardInterrupt
+            try:
+                self.executor.spin_once(timeout_sec=min(0.05, left))
+            except ExternalShutdownException:
+                raise KeyboardInterrupt from None
         return True
 
     def close(self) -> None:

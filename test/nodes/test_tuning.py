@@ -5,8 +5,10 @@ run coordinator's parameters reaches every agent at that tick and is in the bag;
 from __future__ import annotations
 
 from collections import defaultdict
+import json
 import math
 import subprocess
+import sys
 import threading
 import time
 
@@ -27,6 +29,7 @@ from lb_consensus.nodes.qos import RUN_CONTROL_QOS, TUNING_QOS  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(400)]
 TICK = 0.1
+LISTENER = REPO / 'test' / 'interop' / 'diagnostics_listener.py'
 TICKS = 250
 NEW_STEP = 0.05  # six_node.yaml: alpha = 0.1
 
@@ -90,6 +93,9 @@ def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_conte
     from lb_consensus import bags
 
     bag = tmp_path / 'bag'
+    # a plain rclpy subscriber that imports nothing of lb_consensus, for 12 s of the run
+    listener = subprocess.Popen([sys.executable, str(LISTENER), '12', '240'], env=ros_env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     launch = subprocess.Popen(
         [str(VENV_BIN / 'lb-launch'), str(REPO / 'config' / 'six_node.yaml'), '--duration',
          str(TICKS * TICK), '--tick-period', str(TICK), '--bag', str(bag)],
@@ -125,10 +131,12 @@ def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_conte
         assert sorted(int(r[0]) for r in rows) == list(range(6)), top.stdout
         (tmp_path / 'lb-top.txt').write_text(top.stdout)
         out, _ = launch.communicate(timeout=300)
+        heard, why = listener.communicate(timeout=60)
     finally:
-        if launch.poll() is None:
-            launch.kill()
-            launch.communicate()
+        for proc in (launch, listener):
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
         watcher.close()
     assert launch.returncode == 0, out[-3000:]
     assert at < TICKS - 10, f'tuned at {at}: the machine was too slow to test it'
@@ -157,7 +165,12 @@ def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_conte
     assert {f'/load_agent_{i}' for i in range(6)} | {'/run_coordinator',
                                                       '/bag_recorder'} <= params, params
 
-    # /diagnostics: one status per agent, about once a second, for the whole run
+    # /diagnostics, as a plain subscriber hears it: six statuses at about 1 Hz
+    assert listener.returncode == 0, why
+    plain = json.loads(heard)
+    assert {f'agent_{i}' for i in range(6)} <= set(plain), plain
+    assert all(0.8 < plain[f'agent_{i}']['rate_hz'] < 1.25 for i in range(6)), plain
+    # and our own watcher: one status per agent, about once a second, for the whole run
     assert set(watcher.statuses) >= {f'agent_{i}' for i in range(6)}, set(watcher.statuses)
     for i in range(6):
         stamps = sorted({ns for ns, _ in watcher.statuses[f'agent_{i}']})
