@@ -319,7 +319,7 @@ class LoadAgent(Node):
     def ticks_since_heard(self, now_s: float) -> float | None:
         """Ticks since a neighbour's load last arrived (since the start if none did yet);
         None before the start or without in-neighbours."""
-        if self._started_s is None or not self._load_subs:
+        if self._started_s is None or not self._load_subs or now_s < self._started_s:
             return None
         last = self._heard_s if self._heard_s is not None else self._started_s
         return max(now_s - max(last, self._started_s), 0.0) / self.tick_period
@@ -352,7 +352,9 @@ class LoadAgent(Node):
         if msg.ticks:
             self.max_ticks = int(msg.ticks)
         self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period, 2)
-        self._started_s = time.monotonic()
+        # tick 0 may be ahead (the coordinator's start margin): silence counts from it
+        ahead_s = (self.clock.start_ns - self.get_clock().now().nanoseconds) / 1e9
+        self._started_s = time.monotonic() + max(ahead_s, 0.0)
         if self.restored_tick is not None:
             # a restarted agent goes on from now: the ticks it was down are a gap in the bag
             self.clock.skip_to(self.get_clock().now().nanoseconds)
