@@ -552,6 +552,10 @@ class AgentCore:
                                                  change.step_size > 0):
             raise ValueError(f'tuning {change.sequence}: step_size {change.step_size!r} is '
                              'not a finite number > 0')
+        for key in ('fault_drop', 'fault_duplicate'):
+            value = getattr(change, key)
+            if value is not None and not 0.0 <= value < 1.0:
+                raise ValueError(f'tuning {change.sequence}: {key} {value!r} is not in [0, 1)')
         self._tunings[change.sequence] = change
         return True
 

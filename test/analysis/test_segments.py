@@ -19,7 +19,7 @@ import yaml
 from lb_consensus import analysis
 from lb_consensus.analysis import report
 from lb_consensus.cli.analyze import main as cli
-from lb_consensus.core.agent_core import AgentConfig, AgentCore
+from lb_consensus.core.agent_core import AgentConfig, AgentCore, Tuning
 from lb_consensus.core.scenario import parse_scenario
 
 from test_analysis import FLUID, START_NS, Synth, TICK_NS
@@ -68,11 +68,13 @@ def write_tuned_run(path: Path, tunings: list[dict], *, late: dict[int, int] | N
     src, dst, _ = scen.links.edge_arrays(scen.n)
     rng = np.random.default_rng(11)
     last = [(0.0, 0.0)] * scen.n
+    for i, c in enumerate(cores):  # what an agent does with each RunTuning it hears
+        for u in tunings:
+            try:
+                c.tune(_tuning(u, late.get(i, 0)))
+            except ValueError:
+                pass  # a value out of range: the agent refuses the change
     for t in range(ticks):
-        for i, c in enumerate(cores):
-            for u in tunings:
-                if t == u['from_tick'] + late.get(i, 0):
-                    c.cfg = _tuned(c.cfg, u)
         base = START_NS + t * TICK_NS
         for i, c in enumerate(cores):
             q = c.publish_state(t)
@@ -92,13 +94,15 @@ def write_tuned_run(path: Path, tunings: list[dict], *, late: dict[int, int] | N
     return cores
 
 
-def _tuned(cfg: AgentConfig, u: dict) -> AgentConfig:
-    """What an agent does with a RunTuning: its changed values from now on."""
-    if u.get('step_size', NAN) > 0:  # (NaN: unchanged; a step <= 0 is refused)
-        cfg = replace(cfg, step_kind='constant', alpha=u['step_size'])
-    if u.get('redistribution', -1) in (0, 1):
-        cfg = replace(cfg, redistribution=bool(u['redistribution']))
-    return cfg
+def _tuning(u: dict, late: int) -> Tuning:
+    """The core's Tuning of RunTuning fields (NaN / -1: unchanged), ``late`` ticks late."""
+    def value(key: str) -> float | None:
+        x = u.get(key, NAN)
+        return None if math.isnan(x) else float(x)
+    redistribution = u.get('redistribution', -1)
+    return Tuning(u['sequence'], u['from_tick'] + late, value('step_size'),
+                  None if redistribution < 0 else bool(redistribution), value('fault_drop'),
+                  value('fault_duplicate'))
 
 
 STEP_CHANGE = [{'sequence': 1, 'from_tick': SWITCH, 'step_size': ALPHA2}]
