@@ -6,7 +6,8 @@ with their ticks, and half a tick later runs the local voting step of the core: 
 whole jobs to neighbours (JobTransfer, exactly once with acknowledgements and retries) or
 asks them for jobs (TransferRequest). It reports completed jobs and observed link delays.
 
-Parameters (read once at start-up; a bad value stops the node with one line):
+Parameters (read once at start-up and read-only; a bad value stops the node with one line;
+``mode`` defaults to the scenario's):
 
 scenario (path of a scenario YAML; then agent_id is all it needs) | agent_id (int) |
 mode ('' = the scenario's, 'paper' or 'jobs') | tick_period (s) | ticks (0 = until stopped) |
@@ -15,6 +16,10 @@ the agent starts by itself once its neighbours are discovered, or after discover
 retry_ticks | summary (print one JSON line at exit).
 Without a scenario file: neighbors (int[]), productivity, initial_queue, and the protocol's
 alpha and weights describe a one-agent view (links always open, no noise or delay).
+The /diagnostics thresholds diag_late_fraction, diag_latency_fraction, diag_max_retries and
+diag_silence_ticks may be changed while running (nodes/diagnostics.py). The step size,
+redistribution and fault probabilities change run-wide only, from a named tick: the
+RunTuning messages of the run coordinator (lb/tuning).
 """
 
 from __future__ import annotations

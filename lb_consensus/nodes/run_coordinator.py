@@ -5,7 +5,10 @@ default 0.1), mode ('' = the scenario's, 'paper' or 'jobs'), recorder (bool: wai
 bag recorder hears every topic), control_readers (0 = one per agent plus the topology
 manager and the job source, and the recorder with ``recorder``: the ``ros2 run`` set of one
 process per node), topology_managers (default 1: one per host), discovery_timeout (s, 0 =
-20 + n / 20), start_margin (s, default 0.5), summary (bool).
+20 + n / 20), start_margin (s, default 0.5), summary (bool): all read-only (start-up).
+Run-wide tuning (nodes/tuning.py): step_size, redistribution, fault_drop, fault_duplicate and
+tune_at_tick may be set while the run goes on (``lb-param tune --at-tick T step_size=0.05``);
+each accepted change is a RunTuning on lb/tuning that every agent applies from tick T.
 
 It waits until every agent's load topic has its readers (the E_max neighbours, and the
 recorder), ``control_readers`` nodes read ``lb/control`` and the topology managers publish,
