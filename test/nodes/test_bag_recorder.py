@@ -67,10 +67,12 @@ def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):
         nodes.append(recorder)
         executor.add_node(recorder)
         control_topic = '/' + CONTROL_TOPIC
-        wanted = set(pubs) | {control_topic}
+        # every topic, and the recorder's own parameters in effect (lb/parameters)
+        wanted = set(pubs) | {control_topic, '/lb/parameters'}
         assert spin_until(executor, lambda: wanted <= set(recorder.recorded_topics)
                           and all(p.get_subscription_count() for p, _ in pubs.values())
-                          and recorder.counts.get(control_topic) == 1, timeout=60.0), \
+                          and recorder.counts.get(control_topic) == 1
+                          and recorder.counts.get('/lb/parameters', 0) >= 1, timeout=60.0), \
             f'recorder has {recorder.recorded_topics}, counts {recorder.counts}'
 
         t0 = time.time_ns()
@@ -87,7 +89,6 @@ def test_recorder_records_every_lb_topic_field_for_field(ros_context, tmp_path):
             recorder.counts
         t1 = time.time_ns()
         counts = recorder.close()
-        # and the parameters in effect of the recorder itself (lb/parameters)
         assert counts.pop('/lb/parameters', 0) >= 1
         assert counts == {t: len(v) for t, v in sent.items()}
         assert '/other/note' not in recorder.recorded_topics
