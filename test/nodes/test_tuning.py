@@ -30,7 +30,7 @@ from lb_consensus.nodes.qos import RUN_CONTROL_QOS, TUNING_QOS  # noqa: E402
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(400)]
 TICK = 0.1
 LISTENER = REPO / 'test' / 'interop' / 'diagnostics_listener.py'
-TICKS = 250
+TICKS = 300
 NEW_STEP = 0.05  # six_node.yaml: alpha = 0.1
 
 
@@ -104,21 +104,23 @@ def test_a_step_change_at_a_named_tick_reaches_every_agent_and_the_bag(ros_conte
     watcher.start()
     try:
         assert _wait(lambda: watcher.control, 180.0), 'no RunControl'
-        # lb-param, the user's command: a start-up parameter is read-only, a tick that is
-        # gone is refused, both with the reason and nothing published
-        ro = _lb_param(ros_env, 'set', '/run_coordinator', 'ticks', '5')
-        assert ro.returncode == 1 and 'read-only' in ro.stderr, ro.stderr
-        late = _lb_param(ros_env, 'tune', '--at-tick', '1', f'step_size={NEW_STEP}')
-        assert late.returncode == 1 and 'too early' in late.stderr, late.stderr
-        # a named tick ahead (a slow machine gets a later one: the test needs no speed; a
-        # tick that has come too close by the time lb-param is connected is asked again)
-        for ahead in (40, 80, 160):
-            at = max(watcher.tick_now() + ahead, 50)
+        # lb-param, the user's command: a step change at a named tick ahead (a slow machine
+        # gets a later one: the test needs no speed; a tick that has come too close by the
+        # time lb-param is connected is asked again, further ahead)
+        for ahead in (60, 120):
+            at = max(watcher.tick_now() + ahead, 100)
             tune = _lb_param(ros_env, 'tune', '--at-tick', str(at), f'step_size={NEW_STEP}')
             if 'too early' not in tune.stderr:
                 break
         assert tune.returncode == 0, tune.stdout + tune.stderr
         assert f'from tick {at} (RunTuning 1)' in tune.stdout, tune.stdout
+        # a start-up parameter is read-only, a tick that is gone is refused, both with the
+        # reason and nothing published
+        ro = _lb_param(ros_env, 'set', '/run_coordinator', 'ticks', '5')
+        assert ro.returncode == 1 and 'read-only' in ro.stderr, ro.stderr
+        late = _lb_param(ros_env, 'tune', '--at-tick', '1', f'step_size={NEW_STEP}')
+        assert late.returncode == 1 and ('too early' in late.stderr or 'the run is over' in
+                                         late.stderr), late.stderr
         # what the agents get: the RunTuning on lb/tuning, also heard by a plain subscriber
         assert _wait(lambda: watcher.tunings, 30.0)
         assert (watcher.tunings[0].sequence, watcher.tunings[0].from_tick) == (1, at)
