@@ -7,7 +7,10 @@ noise, delays 0/1): agent-ticks per second, median of 3 runs, with one and two w
 processes, beside the one-loop-per-agent pure-Python reference (``sim.reference_fluid``,
 ``protocol.local_voting`` per agent) timed on a few ticks; (b) jobs mode on ring_1024 and
 ring_1024_initial (10^6 jobs) with and without redistribution, each case in a subprocess:
-wall seconds, peak RSS (VmHWM) and makespan. Prints the JSON and writes it to --out.
+wall seconds, peak RSS (VmHWM) and makespan; (c) the jobs-mode ensemble of six_node (200
+replicas, 400 ticks, the ensemble bands included): wall seconds and agent-ticks per second
+with two worker processes against one (the baseline, same run), median of 3 repeats.
+Prints the JSON and writes it to --out.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import emit  # noqa: E402
 
 FLUID_TARGET = 20e6  # agent-ticks per second
+ENSEMBLE_WALL_TARGET = 30.0  # seconds: six_node jobs, 200 replicas x 400 ticks, 2 workers
+ENSEMBLE_BEFORE_S = 179.0  # the same case before the replica blocks (issue 14)
 JOBS_WALL_TARGET = 30.0  # seconds per case
 JOBS_RSS_TARGET = 2048.0  # MiB per case
 
@@ -141,6 +146,47 @@ def jobs_bench() -> list[dict]:
     return cases
 
 
+def ensemble_bench(*, replicas: int, ticks: int, repeats: int) -> dict:
+    """six_node in jobs mode: R replicas with their bands, workers 1 (baseline) and 2."""
+    from lb_consensus.core.ensemble import simulate_ensemble
+
+    s = load_scenario(REPO / 'config' / 'six_node.yaml')
+    work = s.n * replicas * ticks
+    out: dict = {'scenario': 'six_node', 'mode': 'jobs', 'agents': s.n,
+                 'replicas': replicas, 'ticks': ticks, 'repeats': repeats,
+                 'before_s': ENSEMBLE_BEFORE_S}
+    simulate_ensemble(s, replicas=2, ticks=5, mode='jobs')  # warm-up (imports, theory)
+    bands = {}
+    for workers in (1, 2):
+        walls = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            ens = simulate_ensemble(s, replicas=replicas, ticks=ticks, mode='jobs',
+                                    workers=workers)
+            walls.append(time.perf_counter() - t0)
+        med = statistics.median(walls)
+        bands[workers] = ens.bands
+        out[f'workers_{workers}'] = {'wall_s': [round(w, 3) for w in walls],
+                                     'median_wall_s': round(med, 3),
+                                     'agent_ticks_per_s': work / med,
+                                     'replica_blocks': ens.result.extra['replica_blocks']}
+        if workers == 1:
+            leds = [e.check() for e in ens.result.engines]
+            out['conservation_check'] = all(led.in_flight_count == 0 for led in leds) and \
+                sum(led.arrived_count for led in leds) == replicas * ens.result.jobs
+    out['same_bands_workers_1_2'] = all(
+        np.array_equal(v, bands[2].arrays()[k]) for k, v in bands[1].arrays().items())
+    out['floor'] = {'mean': bands[1].floor, 'q05': bands[1].floor_q05,
+                    'q95': bands[1].floor_q95}
+    w2 = out['workers_2']['median_wall_s']
+    out['speedup_workers_2_vs_1'] = out['workers_1']['median_wall_s'] / w2
+    out['speedup_vs_before'] = ENSEMBLE_BEFORE_S / w2
+    out['target_wall_s'] = ENSEMBLE_WALL_TARGET
+    out['pass'] = bool(w2 < ENSEMBLE_WALL_TARGET and out['conservation_check']
+                       and out['same_bands_workers_1_2'])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; JSON on stdout and in --out."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -156,14 +202,19 @@ def main(argv: list[str] | None = None) -> int:
     fluid = fluid_bench(replicas=64, ticks=60 if args.quick else 300,
                         ref_ticks=1 if args.quick else 3, repeats=1 if args.quick else 3)
     jobs = [] if args.quick else jobs_bench()
+    ensemble = ensemble_bench(replicas=20 if args.quick else 200, ticks=400,
+                              repeats=1 if args.quick else 3)
     report = {
         'machine': {'cpus': os.cpu_count(), 'python': platform.python_version(),
                     'numpy': np.__version__, 'processor': platform.processor()},
         'fluid': fluid,
         'jobs': jobs,
+        'jobs_ensemble': ensemble,
         'targets': {'fluid_agent_ticks_per_s': FLUID_TARGET,
-                    'jobs_wall_s': JOBS_WALL_TARGET, 'jobs_peak_rss_mib': JOBS_RSS_TARGET},
-        'pass': bool(fluid['pass'] and all(c.get('pass') for c in jobs)),
+                    'jobs_wall_s': JOBS_WALL_TARGET, 'jobs_peak_rss_mib': JOBS_RSS_TARGET,
+                    'jobs_ensemble_wall_s': ENSEMBLE_WALL_TARGET},
+        'pass': bool(fluid['pass'] and all(c.get('pass') for c in jobs)
+                     and ensemble['pass']),
         'bench_wall_s': round(time.perf_counter() - t0, 2),
     }
     emit(report, args.out)

@@ -6,6 +6,15 @@
 
 Prints a short summary (the summary JSON with ``--json``) on stdout and a progress bar on
 stderr for long runs. Bad input is one line ``lb-sim: <message>`` on stderr, exit 2.
+
+With R > 1 replicas the run always gets its ensemble bands (``core.ensemble``): per tick
+the mean and the 1, 5, 95, 99 % quantiles over the replicas of every load x_i, of Err(t),
+|D(t)| and (redistribution on) ||x_t - xbar(tau_t)||^2 in sim.npz (``band_loads`` (K, 5,
+n), ``band_err``, ``band_max_dev``, ``band_distance`` (T+1, 5); ``band_stats`` names axis
+1), the pooled Err^2 floor in the summary's ``bands``, and ``bands.png`` (per agent its
+mean and the 1-99 % and 5-95 % bands, and Err(t)). ``loads`` stays (K, R, n).
+``--workers W``: processes over the replica blocks, in both modes (the numbers do not
+depend on W).
 """
 
 from __future__ import annotations
@@ -20,14 +29,20 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 import sys  # noqa: E402
-from typing import Any, Mapping  # noqa: E402
+
+import numpy as np  # noqa: E402
+from typing import Any, Mapping, TYPE_CHECKING  # noqa: E402
 
 from lb_consensus.cli.errors import command, Parser  # noqa: E402
 from lb_consensus.core.scenario import MODES, load_scenario  # noqa: E402
 
+if TYPE_CHECKING:
+    from lb_consensus.core.ensemble import SimBands
+
 __all__ = ['main']
 
 LONG_RUN = 5e7  # agent-ticks above which the progress bar is on by default (on a terminal)
+PLOT_AGENTS = 12  # bands.png shows at most this many agents (the first ones)
 
 
 def _int_at_least(low: int):
@@ -64,7 +79,8 @@ def _parser() -> Parser:
     p.add_argument('--record-every', type=_positive, default=1,
                    help='record loads and queues every K ticks (metrics: every tick)')
     p.add_argument('--workers', type=_positive, default=1,
-                   help='processes for the fluid mode\'s replica blocks (16 replicas each)')
+                   help='processes over the replica blocks (both modes; the numbers do not '
+                   'depend on it)')
     bar = p.add_mutually_exclusive_group()
     bar.add_argument('--progress', dest='progress', action='store_true', default=None,
                      help='always show the progress bar on stderr')
@@ -84,12 +100,60 @@ def _text(summary: Mapping[str, Any], out: Path) -> str:
         f"final Err {summary['final_err']:.4g}, final |D| {summary['final_max_dev']:.4g}, "
         f"peak |D| {summary['peak_max_dev']:.4g}",
     ]
+    if 'bands' in summary:
+        b = summary['bands']
+        lines.append(f"ensemble bands over {summary['replicas']} replicas in {out}/sim.npz "
+                     f"and {out}/bands.png; Err^2 floor (last {b['floor_ticks']} ticks) "
+                     f"{b['floor']:.4g} (5-95 %: {b['floor_q05']:.4g} .. "
+                     f"{b['floor_q95']:.4g})")
     if 'theory' in summary:
         lines.append(f"E||x - xbar(tau)||^2 vs the averaged model: max "
                      f"{summary['theory']['mse_max']:.4g}, final "
                      f"{summary['theory']['mse_final']:.4g}")
     lines.append(f'wrote {out}/sim.npz and {out}/summary.json')
     return '\n'.join(lines)
+
+
+def plot_bands(bands: SimBands, path: Path) -> None:
+    """bands.png: per agent (the first PLOT_AGENTS) its mean load and the 1-99 % and 5-95 %
+    bands over the replicas, and Err(t) the same way."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    n = bands.loads.shape[2]
+    shown = min(n, PLOT_AGENTS)
+    cols = min(4, shown + 1)
+    rows = -(-(shown + 1) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False,
+                             constrained_layout=True)
+    flat = list(axes.ravel())
+    i01, i05, i95, i99 = (bands.stat(k) for k in ('q01', 'q05', 'q95', 'q99'))
+    t = bands.record_ticks
+
+    def panel(ax: Any, ticks: Any, band: Any, title: str) -> None:
+        ax.fill_between(ticks, band[:, i01], band[:, i99], color='tab:blue', alpha=0.18,
+                        lw=0, label='1-99 %')
+        ax.fill_between(ticks, band[:, i05], band[:, i95], color='tab:blue', alpha=0.35,
+                        lw=0, label='5-95 %')
+        ax.plot(ticks, band[:, 0], color='tab:blue', lw=1.2, label='mean')
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel('tick', fontsize=8)
+        ax.tick_params(labelsize=7)
+
+    for i in range(shown):
+        panel(flat[i], t, bands.loads[:, :, i], f'agent {i}: load x_{i}')
+    ax = flat[shown]
+    panel(ax, np.arange(bands.err.shape[0]), bands.err, 'Err(t) (log scale)')
+    ax.set_yscale('log' if bands.err.min() > 0 else 'symlog')
+    ax.legend(fontsize=7)
+    for extra in flat[shown + 1:]:
+        extra.set_visible(False)
+    more = f' (agents 0-{shown - 1} of {n})' if shown < n else ''
+    fig.suptitle(f'{bands.scenario}, mode {bands.mode}: {bands.replicas} replicas, '
+                 f'seed {bands.seed}{more}', fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 @command('lb-sim')
@@ -112,8 +176,17 @@ def main(argv: list[str] | None = None) -> int:
                       record_every=args.record_every, progress=progress,
                       workers=args.workers)
     out = Path(args.out) if args.out else Path('runs') / 'sim' / scenario.name
+    if args.replicas > 1:
+        from lb_consensus.core.ensemble import ensemble_bands
+
+        result.bands = ensemble_bands(result)
+        out.mkdir(parents=True, exist_ok=True)
+        plot_bands(result.bands, out / 'bands.png')
     result.save(out)
     summary = result.summary()
+    if result.bands is not None:
+        summary['bands']['plot'] = 'bands.png'
+        (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

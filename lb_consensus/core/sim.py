@@ -57,11 +57,12 @@ from lb_consensus.core.scenario import (Mode, MODES, NOISE_SAMPLING, NoiseSampli
 from lb_consensus.core.workload import generate_jobs, initial_jobs, Jobs
 
 if TYPE_CHECKING:
+    from lb_consensus.core.ensemble import SimBands
     from lb_consensus.core.jobs import JobQueues
 
 __all__ = [
     'SimResult', 'reference_fluid', 'simulate', 'NOISE_SAMPLING', 'NoiseSampling',
-    'SimSummary', 'SimExtra', 'Sojourn', 'SimTheory', 'TheoryFit',
+    'SimSummary', 'SimExtra', 'Sojourn', 'SimTheory', 'TheoryFit', 'BandsSummary',
 ]
 
 PROTOCOL_STREAM = 0  # stream of links, delays and noise
@@ -532,6 +533,7 @@ class SimTheory(TheoryFit):
     """``TheoryFit`` with the arrays behind it (saved in sim.npz, not in the summary)."""
 
     mse: np.ndarray  # (T+1,) replica mean of ||x(t) - reference(t)||^2
+    distance: np.ndarray  # (T+1, R) ||x(t) - reference(t)||^2 of each replica
     trajectory: np.ndarray  # (T+1, n) the averaged model's loads (the reference)
 
 
@@ -539,8 +541,8 @@ class SimExtra(TypedDict, total=False):
     """Mode-specific facts of a run (the summary's last keys)."""
 
     noise_sampling: Literal['link', 'agent']  # how the noise was drawn (jobs mode: always 'link')
-    workers: int  # fluid (paper) mode: processes for the replica blocks
-    replica_blocks: int  # fluid (paper) mode: blocks of 16 replicas (one random stream each)
+    workers: int  # fluid, and jobs with replicas > 1: processes for the replica blocks
+    replica_blocks: int  # the same: blocks of replicas (fluid: 16, one stream each; jobs: <= 50)
     arriving_jobs: int  # jobs mode: jobs that arrived in ticks 0..ticks
     initial_jobs: int  # jobs mode: jobs the initial queues were split into
 
@@ -573,12 +575,31 @@ class _SimSummaryRequired(TypedDict):
     work_clipped: float  # fluid: work added by clipping queues at 0 (0 in jobs mode)
 
 
+class _BandsSummaryRequired(TypedDict):
+    """The keys every bands summary has."""
+
+    file: str  # the file that holds the band arrays ('sim.npz', beside summary.json)
+    stats: list[str]  # axis 1 of every band array: mean, q01, q05, q95, q99 (over replicas)
+    arrays: list[str]  # the band keys: band_loads (K, 5, n), band_err ... (T+1, 5), ...
+    floor: float  # mean over the replicas of each one's mean Err^2 over the last floor_ticks
+    floor_q05: float  # 5 % quantile over the replicas of that per-replica floor
+    floor_q95: float  # 95 % quantile over the replicas of that per-replica floor
+    floor_ticks: int  # the last ticks the floor averages over (50, or all if fewer)
+
+
+class BandsSummary(_BandsSummaryRequired, total=False):
+    """Where a run's ensemble bands are (``core.ensemble``) and its pooled Err^2 floor."""
+
+    plot: str  # lb-sim: the PNG beside sim.npz (per agent mean and bands, and Err(t))
+
+
 class SimSummary(_SimSummaryRequired, SimExtra, total=False):
     """``SimResult.summary()`` (summary.json, lb-sim --json): replica means at the end."""
 
     final_jobs_in_queue: float  # jobs mode: jobs queued at the end (replica mean)
     sojourn: Sojourn  # jobs mode, when some job completed
     theory: TheoryFit  # with the theory comparison (redistribution on)
+    bands: BandsSummary  # with ensemble bands (lb-sim with --replicas > 1)
 
 
 @dataclass
@@ -600,7 +621,10 @@ class SimResult:
     sojourn: Sojourn | None = None
     theory: SimTheory | None = None
     extra: SimExtra = field(default_factory=SimExtra)
-    engines: list[JobQueues] = field(default_factory=list, repr=False)  # jobs mode
+    # jobs mode, run in this process (workers 1): each block's engine (agent r * n + i and
+    # job id ``id * B + r`` for its replica r of B); with workers, each block was check()ed
+    engines: list[JobQueues] = field(default_factory=list, repr=False)
+    bands: SimBands | None = field(default=None, repr=False)  # core.ensemble's bands
 
     @property
     def seed(self) -> int:
@@ -645,10 +669,13 @@ class SimResult:
             out['theory'] = {'mse_max': th['mse_max'], 'mse_final': th['mse_final'],
                              'mse_max_per_agent': th['mse_max_per_agent']}
         out.update(self.extra)
+        if self.bands is not None:
+            out['bands'] = self.bands.summary()
         return out
 
     def save(self, out_dir: str | Path) -> Path:
-        """Write ``sim.npz`` (record_ticks, loads, queues, metric_*) and ``summary.json``."""
+        """Write ``sim.npz`` (record_ticks, loads, queues, metric_*, theory_*, band_*) and
+        ``summary.json``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         # Any: numpy's stub checks **kwds against savez_compressed's allow_pickle: bool too
@@ -658,6 +685,8 @@ class SimResult:
         if self.theory is not None:
             arrays['theory_mse'] = self.theory['mse']
             arrays['theory_trajectory'] = self.theory['trajectory']
+        if self.bands is not None:
+            arrays.update(self.bands.arrays())
         np.savez_compressed(out / 'sim.npz', **arrays)
         (out / 'summary.json').write_text(json.dumps(self.summary(), indent=2) + '\n')
         return out
@@ -710,8 +739,9 @@ def simulate(scenario: Scenario, *, mode: Mode | None = None, replicas: int = 1,
     one normal of the right variance, exact in law and much faster; ``'auto'`` picks
     ``'agent'`` when it applies. ``theory``: compare with ``theory.averaged_trajectory``
     when that module exists (paper mode with redistribution). ``workers``: processes for
-    the fluid mode's replica blocks (blocks of 16 replicas, each with its own random
-    stream, so the result does not depend on ``workers``). ``record_dtype``: of the recorded
+    the replica blocks (fluid: blocks of 16 replicas, each with its own random stream;
+    jobs: blocks of up to ``JOBS_BLOCK`` replicas, each replica with its own stream), so the
+    result does not depend on ``workers``. ``record_dtype``: of the recorded
     loads and queues (float32 halves the memory; metrics are always float64).
     """
     mode = scenario.protocol.mode if mode is None else mode
@@ -735,7 +765,8 @@ def simulate(scenario: Scenario, *, mode: Mode | None = None, replicas: int = 1,
                              'mode needs one measurement per link)')
         return _simulate_jobs(scenario, replicas=replicas, ticks=ticks,
                               redistribution=redistribution, record_every=record_every,
-                              progress=progress, theory=theory, record_dtype=record_dtype)
+                              progress=progress, theory=theory, workers=max(1, int(workers)),
+                              record_dtype=record_dtype)
     return _simulate_fluid(scenario, replicas=replicas, ticks=ticks,
                            redistribution=redistribution, record_every=record_every,
                            progress=progress, noise_sampling=noise_sampling,
@@ -838,15 +869,18 @@ class _FluidPart(TypedDict):
     queues: np.ndarray
     makespan: np.ndarray
     mse_sum: np.ndarray  # (T+1,) sum over the block of ||x - ref||^2 (0 without ref)
+    distance: np.ndarray  # (T+1, R) ||x - ref||^2 per replica (0 without ref)
     record_ticks: np.ndarray
     jobs: int
     noise_sampling: Literal['link', 'agent']
 
 
-def _theory_fit(ref: np.ndarray, mse: np.ndarray, n: int) -> SimTheory:
+def _theory_fit(ref: np.ndarray, mse: np.ndarray, n: int, distance: np.ndarray
+                ) -> SimTheory:
     """The comparison with the averaged model from the replica-mean square distance."""
-    return {'mse': mse, 'trajectory': ref, 'mse_max': float(mse.max()),
-            'mse_final': float(mse[-1]), 'mse_max_per_agent': float(mse.max() / n)}
+    return {'mse': mse, 'trajectory': ref, 'distance': distance,
+            'mse_max': float(mse.max()), 'mse_final': float(mse[-1]),
+            'mse_max_per_agent': float(mse.max() / n)}
 
 
 def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
@@ -886,7 +920,8 @@ def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribu
         mse_sum = np.zeros(ticks + 1)
         for p in parts:  # in block order, as sum() did: 0 + a_0 + a_1 + ...
             mse_sum += p['mse_sum']
-        theory_out = _theory_fit(ref, mse_sum / replicas, scenario.n)
+        distance = np.concatenate([p['distance'] for p in parts], axis=1)
+        theory_out = _theory_fit(ref, mse_sum / replicas, scenario.n, distance)
     return SimResult(
         scenario=scenario, mode='paper', redistribution=redistribution, replicas=replicas,
         ticks=ticks, record_ticks=parts[0]['record_ticks'],
@@ -940,19 +975,17 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
     profile = scenario.agents.productivity_start is not None
     step = scenario.protocol.step
     last_arrival = int(jobs.ticks[-1]) if jobs.count else 0
-
     q = np.tile(np.asarray(scenario.agents.initial_queue, dtype=float) + z0, R)
     hist = np.repeat(q[None, :], net.D, axis=0)  # hist[k] = q(t - k)
     arrived = np.full(R, float(z0.sum()))
-    served_cum = np.zeros(R)
-    created = np.zeros(R)
-    clipped = np.zeros(R)
+    served_cum, created, clipped = np.zeros(R), np.zeros(R), np.zeros(R)
     rec = _record_ticks(ticks, record_every)
     loads: np.ndarray = np.zeros((len(rec), R, n), dtype=record_dtype)
     queues: np.ndarray = np.zeros((len(rec), R, n), dtype=record_dtype)
     metrics = _Metrics(ticks, R)
     makespan = np.full(R, -1, dtype=np.int64)
     mse_sum = np.zeros(ticks + 1)
+    distance = np.zeros((ticks + 1, R) if ref is not None else (0, R))
 
     def observe(t: int, x: np.ndarray, k: int) -> int:
         x2, q2 = x.reshape(R, n), q.reshape(R, n)
@@ -964,6 +997,7 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
         if ref is not None:
             d = x2 - ref[t][None, :]
             mse_sum[t] = float(np.einsum('ij,ij->', d, d))
+            distance[t] = np.einsum('ij,ij->i', d, d)
         if t >= last_arrival and np.any(makespan < 0):
             empty = (makespan < 0) & (q2.max(axis=1) <= 0)
             makespan[empty] = t
@@ -1003,194 +1037,427 @@ def _fluid_block(*, scenario: Scenario, block: int, replicas: int, ticks: int,
         if tick_done is not None:
             tick_done(t + 1)
     return {'metrics': metrics.a, 'loads': loads, 'queues': queues, 'makespan': makespan,
-            'mse_sum': mse_sum, 'record_ticks': rec, 'jobs': int(bounds[ticks + 1]),
+            'mse_sum': mse_sum, 'distance': distance, 'record_ticks': rec,
+            'jobs': int(bounds[ticks + 1]),
             'noise_sampling': 'agent' if net.aggregate else 'link'}
 
 
 # -- jobs mode ----------------------------------------------------------------------------
 
-def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
-                   record_every: int, progress: bool, theory: bool,
-                   record_dtype: npt.DTypeLike = np.float32) -> SimResult:
-    """Whole jobs in FIFO queues (``jobs.JobQueues``), replicas one after another.
+JOBS_BLOCK = 50  # jobs-mode replicas per block at most: one engine, one vectorised tick loop
+JOBS_BLOCK_JOBS = 2_000_000  # and at most this many jobs per block's engine (~160 MB)
 
-    Replica r draws its links, delays and noise from its own stream (``_block_rng(r)``);
-    every replica gets the same jobs. Per tick: the flows of the open links
-    (``protocol.link_flows``, oriented so work goes from the more to the less loaded end)
-    move whole jobs from the tails of the giving queues in one ``transfer`` call (the last
-    job rounded up at random, so moved work equals the flow on average), then every
-    agent serves p_i (jobs finished in tick t complete at tick t + 1, the first tick they
-    are gone), then the arrivals of tick t + 1 join.
+
+def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribution: bool,
+                   record_every: int, progress: bool, theory: bool, workers: int = 1,
+                   record_dtype: npt.DTypeLike = np.float32) -> SimResult:
+    """Whole jobs in FIFO queues (``jobs.JobQueues``), replicas in blocks.
+
+    Replica r draws its links, delays, noise and round-ups from its own stream
+    (``_block_rng(r)``), in the same order as when it runs alone; every replica gets the
+    same jobs. Per tick: the flows of the open links (``protocol.link_flows``, oriented so
+    work goes from the more to the less loaded end) move whole jobs from the tails of the
+    giving queues in one ``transfer`` call (the last job rounded up at random, so moved
+    work equals the flow on average), then every agent serves p_i (jobs finished in tick t
+    complete at tick t + 1, the first tick they are gone), then the arrivals of tick t + 1
+    join.
+
+    A block of replicas (``_jobs_blocks``) shares one engine of B * n agents (agent
+    ``r * n + i``, job id ``id * B + r``) and one tick loop vectorised over its replicas;
+    an engine's operations act on each agent's queue alone, so every replica's numbers are
+    those of the replica run alone, whatever the blocks and ``workers`` (processes over
+    the blocks). ``SimResult.engines``: the blocks' engines when they ran in this process
+    (``workers == 1``); with workers, each block's ``check()`` runs in its worker instead.
     """
     start = time.perf_counter()
-    run = _JobsRun(scenario, replicas=replicas, ticks=ticks, redistribution=redistribution,
-                   record_every=record_every, progress=progress, theory=theory,
-                   record_dtype=record_dtype)
-    for r in range(replicas):
-        run.replica(r)
-    run.bar.close()
-    return run.result(time.perf_counter() - start)
+    shared = _jobs_shared(scenario, ticks, theory and redistribution)
+    first = np.cumsum([0] + _jobs_blocks(replicas, shared.total_jobs, workers))
+    tasks = [_JobsTask(scenario=scenario, first=int(a), count=int(b - a), ticks=ticks,
+                       redistribution=redistribution, record_every=record_every,
+                       theory=theory and redistribution, record_dtype=record_dtype,
+                       keep_engine=workers <= 1 or len(first) <= 2)
+             for a, b in zip(first[:-1], first[1:])]
+    bar = _Progress(ticks * replicas, enabled=progress, label=f'{scenario.name} jobs')
+    parts: list[_JobsPart] = []
+    if workers > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        method = 'fork' if 'fork' in mp.get_all_start_methods() else 'spawn'
+        with mp.get_context(method).Pool(min(workers, len(tasks))) as pool:
+            for part in pool.imap(_jobs_block_task, tasks):
+                parts.append(part)
+                bar.update(ticks * int(first[len(parts)]))
+    else:
+        for task in tasks:
+            def tick_done(t: int, done: int = ticks * task['first'],
+                          width: int = task['count']) -> None:
+                bar.update(done + t * width)
+
+            parts.append(_jobs_block(task, shared, tick_done=tick_done))
+    bar.close()
+    _JOBS_SHARED.clear()
+    return _jobs_result(scenario, shared, parts, replicas=replicas, ticks=ticks,
+                        redistribution=redistribution, workers=workers,
+                        wall=time.perf_counter() - start)
 
 
-class _JobsRun:
-    """A jobs-mode run: the jobs every replica gets, and the records all replicas fill."""
+def _jobs_blocks(replicas: int, jobs: int, workers: int) -> list[int]:
+    """Replicas per jobs-mode block: equal blocks (the last one smaller) of at most
+    JOBS_BLOCK replicas and JOBS_BLOCK_JOBS jobs, at least one block per worker.
 
-    EXTRA = ('jobs_in_queue', 'jobs_arrived', 'jobs_completed', 'jobs_moved', 'work_moved')
-
-    def __init__(self, scenario: Scenario, *, replicas: int, ticks: int,
-                 redistribution: bool, record_every: int, progress: bool, theory: bool,
-                 record_dtype: npt.DTypeLike) -> None:
-        n, R = scenario.n, replicas
-        self.scenario, self.replicas, self.ticks = scenario, R, ticks
-        self.redistribution = redistribution
-        self.jobs = generate_jobs(scenario)
-        self.init = initial_jobs(scenario)
-        self.bounds, _ = self.jobs.work_by_tick(ticks, n)
-        self.last_arrival = int(self.jobs.ticks[-1]) if self.jobs.count else 0
-        self.total_jobs = self.init.count + self.jobs.count
-        self.rec = _record_ticks(ticks, record_every)
-        self.loads: np.ndarray = np.zeros((len(self.rec), R, n), dtype=record_dtype)
-        self.queues: np.ndarray = np.zeros((len(self.rec), R, n), dtype=record_dtype)
-        self.metrics = _Metrics(ticks, R, extra=self.EXTRA)
-        self.makespan = np.full(R, -1, dtype=np.int64)
-        self.ref = _theory_reference(scenario, ticks) if theory and redistribution else None
-        self.mse_sum = np.zeros(ticks + 1)  # sum over replicas of ||x - ref||^2 (with ref)
-        self.bar = _Progress(ticks * R, enabled=progress, label=f'{scenario.name} jobs')
-        self.engines: list[JobQueues] = []
-        self.sojourn: list[np.ndarray] = []
-
-    def _engine(self) -> JobQueues:
-        """A replica's queues at tick 0: the initial jobs, then the arrivals of tick 0."""
-        from lb_consensus.core.jobs import JobQueues
-
-        jobs, init, hi0 = self.jobs, self.init, self.bounds[1]
-        eng = JobQueues(self.scenario.n, capacity=max(self.total_jobs, 16))
-        if init.count:
-            eng.add(init.agents, init.ids, init.complexities, 0)
-        if hi0:
-            eng.add(jobs.agents[:hi0], init.count + np.arange(hi0), jobs.complexities[:hi0],
-                    jobs.ticks[:hi0])
-        return eng
-
-    def replica(self, r: int) -> None:
-        """Run replica r for all ticks, recording its metrics, loads and queues."""
-        scenario, ticks, jobs, init, bounds = (self.scenario, self.ticks, self.jobs,
-                                               self.init, self.bounds)
-        net = _Network(scenario, 1, noise_sampling='link')
-        rng = _block_rng(scenario, r)
-        eng = self._engine()
-        arrived = float(jobs.complexities[:bounds[1]].sum())
-        moved_jobs = 0
-        moved_work = 0.0
-        q = eng.queued_work()
-        hist = np.repeat(q[None, :], net.D, axis=0)
-        k = 0
-        metrics, a, rec, loads, queues = (self.metrics, self.metrics.a, self.rec, self.loads,
-                                          self.queues)
-        ref, mse_sum, bar = self.ref, self.mse_sum, self.bar
-        step = scenario.protocol.step
-        profile = scenario.agents.productivity_start is not None
-        for t in range(ticks + 1):
-            # observe q(t)
-            x = q * net.invp_flat
-            led = eng.ledger()
-            metrics.record(t, q[None, :], float(net.p.sum()), x[None, :], np.array([arrived]),
-                           np.array([led.served_work]), np.zeros(1), np.zeros(1))
-            a['jobs_in_queue'][t, r] = led.queued_count
-            a['jobs_arrived'][t, r] = led.arrived_count
-            a['jobs_completed'][t, r] = led.completed_count
-            a['jobs_moved'][t, r] = moved_jobs
-            a['work_moved'][t, r] = moved_work
-            if k < len(rec) and rec[k] == t:
-                loads[k, r] = x
-                queues[k, r] = q
-                k += 1
-            if ref is not None:
-                d = x - ref[t]
-                mse_sum[t] += float(d @ d)
-            if t == ticks:
-                break
-            if profile:
-                net.set_productivity(scenario.agents.productivity_at(t))
-                x = q * net.invp_flat
-            if self.redistribution:
-                count, work = _transfer_jobs(net, eng, rng, hist, x, t, float(step.at(t)))
-                moved_jobs += count
-                moved_work += work
-            eng.serve(net.p, t + 1)
-            lo, hi = bounds[t + 1], bounds[t + 2]
-            if hi > lo:
-                eng.add(jobs.agents[lo:hi], init.count + np.arange(lo, hi),
-                        jobs.complexities[lo:hi], jobs.ticks[lo:hi])
-                arrived += float(jobs.complexities[lo:hi].sum())
-            q = eng.queued_work()
-            if net.D > 1:
-                hist[1:] = hist[:-1]
-            hist[0] = q
-            if profile:
-                net.set_productivity(scenario.agents.productivity_at(t + 1))
-            bar.update(r * ticks + t + 1)
-        self._finish(r, eng)
-
-    def _finish(self, r: int, eng: JobQueues) -> None:
-        """Replica r's makespan and sojourn times; keep its engine."""
-        if eng.all_done and eng.makespan() >= self.last_arrival:
-            self.makespan[r] = max(eng.makespan(), 0)
-        elif self.total_jobs == 0:
-            self.makespan[r] = 0
-        self.sojourn.append(eng.jobs().sojourn_times())
-        self.engines.append(eng)
-
-    def result(self, wall: float) -> SimResult:
-        """The run's result (sojourn statistics over all replicas' completed jobs)."""
-        so = np.concatenate(self.sojourn) if self.sojourn else np.zeros(0)
-        sojourn: Sojourn | None = None
-        if so.size:
-            sojourn = {'completed': int(so.size), 'mean': float(so.mean()),
-                       'median': float(np.median(so)), 'p95': float(np.percentile(so, 95)),
-                       'max': float(so.max())}
-        theory_out = None
-        if self.ref is not None:
-            theory_out = _theory_fit(self.ref, self.mse_sum / self.replicas, self.scenario.n)
-        arriving = int(self.bounds[self.ticks + 1])
-        return SimResult(scenario=self.scenario, mode='jobs',
-                         redistribution=self.redistribution, replicas=self.replicas,
-                         ticks=self.ticks, record_ticks=self.rec, loads=self.loads,
-                         queues=self.queues, metrics=self.metrics.a, makespan=self.makespan,
-                         jobs=self.init.count + arriving, wall_s=wall, sojourn=sojourn,
-                         theory=theory_out, engines=self.engines,
-                         extra={'noise_sampling': 'link', 'arriving_jobs': arriving,
-                                'initial_jobs': self.init.count})
-
-
-def _transfer_jobs(net: _Network, eng: JobQueues, rng: np.random.Generator,
-                   hist: np.ndarray, x: np.ndarray, t: int, alpha: float
-                   ) -> tuple[int, float]:
-    """One tick's transfers of one replica: (jobs, work) moved along the open links.
-
-    Each open link's flow ``protocol.link_flows`` is oriented from the giving to the taking
-    end; all links move their jobs in one ``transfer`` call, the last job of each rounded
-    up at random (unbiased: the moved work follows the fluid flow on average, the averaged
-    model's premise).
+    (The blocks change nothing in the numbers, only the speed and the memory.)
     """
-    draws = net.draw(rng)
-    own = draws.noise_own
-    x_own = x if np.ndim(own) == 0 else (hist[0] + own) * net.invp_flat
-    src, dst, amt = [], [], []
-    for g in net.groups(draws):
-        y_nb, y_own = net.measured(g, hist, x_own)
-        f = protocol.link_flows(alpha, net.p_flat[g.dst], g.b, y_nb, y_own, g.open)
-        give = f > 0  # source j -> target i; negative: i -> j
-        src.append(np.where(give, g.src, g.dst))
-        dst.append(np.where(give, g.dst, g.src))
-        amt.append(np.abs(f))
-    src_a, dst_a, amt_a = (np.concatenate(v) for v in (src, dst, amt))
-    keep = amt_a > 0
-    if not keep.any():
-        return 0, 0.0
-    mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t,
-                      round_up=rng.random(int(keep.sum())))
-    return mv.total_count, mv.total_work
+    size = min(JOBS_BLOCK, max(1, JOBS_BLOCK_JOBS // max(jobs, 1)), -(-replicas // workers))
+    full, rest = divmod(replicas, size)
+    return [size] * full + ([rest] if rest else [])
+
+
+@dataclass
+class _JobsShared:
+    """What every jobs-mode block of a run uses: the jobs and the averaged model."""
+
+    jobs: Jobs
+    init: Jobs
+    bounds: np.ndarray
+    ref: np.ndarray | None  # (T+1, n) the averaged model's loads, None without theory
+
+    @property
+    def total_jobs(self) -> int:
+        return self.init.count + self.jobs.count
+
+
+_JOBS_SHARED: dict[tuple[str, int, int, str, int, bool], _JobsShared] = {}
+
+
+def _jobs_shared(scenario: Scenario, ticks: int, theory: bool) -> _JobsShared:
+    """The run's ``_JobsShared``, computed once and inherited by forked block workers."""
+    key = (scenario.name, scenario.seed, scenario.n, repr(scenario), ticks, theory)
+    got = _JOBS_SHARED.get(key)
+    if got is None:
+        jobs = generate_jobs(scenario)
+        got = _JobsShared(jobs=jobs, init=initial_jobs(scenario),
+                          bounds=jobs.work_by_tick(ticks, scenario.n)[0],
+                          ref=_theory_reference(scenario, ticks) if theory else None)
+        _JOBS_SHARED.clear()
+        _JOBS_SHARED[key] = got
+    return got
+
+
+class _JobsTask(TypedDict):
+    """The arguments of one jobs-mode block (``_jobs_block``), as sent to a worker."""
+
+    scenario: Scenario
+    first: int  # the block's first replica
+    count: int  # its replicas
+    ticks: int
+    redistribution: bool
+    record_every: int
+    theory: bool
+    record_dtype: npt.DTypeLike
+    keep_engine: bool  # return the engine (in process); else check() it and drop it
+
+
+class _JobsPart(TypedDict):
+    """What one jobs-mode block returns (its replicas along axis 1 / 0 of the arrays)."""
+
+    metrics: dict[str, np.ndarray]
+    loads: np.ndarray
+    queues: np.ndarray
+    makespan: np.ndarray
+    distance: np.ndarray | None  # (T+1, B) ||x - ref||^2 per replica (None without ref)
+    record_ticks: np.ndarray
+    sojourn: np.ndarray  # sojourn times of the completed jobs, by replica, in slot order
+    engine: JobQueues | None
+
+
+def _jobs_block_task(task: _JobsTask) -> _JobsPart:
+    return _jobs_block(task, _jobs_shared(task['scenario'], task['ticks'], task['theory']))
+
+
+_JOBS_EXTRA = ('jobs_in_queue', 'jobs_arrived', 'jobs_completed', 'jobs_moved', 'work_moved')
+
+
+def _jobs_engine(shared: _JobsShared, n: int, B: int) -> JobQueues:
+    """A block's queues at tick 0: the initial jobs, then the arrivals of tick 0."""
+    from lb_consensus.core.jobs import JobQueues
+
+    jobs, init, hi0 = shared.jobs, shared.init, int(shared.bounds[1])
+    eng = JobQueues(n * B, capacity=max(shared.total_jobs * B, 16))
+    if init.count:
+        _add_jobs(eng, n, B, init.agents, init.ids, init.complexities, 0)
+    if hi0:
+        _add_jobs(eng, n, B, jobs.agents[:hi0], init.count + np.arange(hi0),
+                  jobs.complexities[:hi0], jobs.ticks[:hi0])
+    return eng
+
+
+def _add_jobs(eng: JobQueues, n: int, B: int, agents: np.ndarray, ids: np.ndarray,
+              cx: np.ndarray, ticks: np.ndarray | int) -> None:
+    """The same jobs to each of the block's B replicas (job-major: ids stay increasing)."""
+    offs = np.arange(B, dtype=np.int64) * n
+    flat = (np.asarray(agents, dtype=np.int64)[:, None] + offs[None, :]).ravel()
+    fid = (np.asarray(ids, dtype=np.int64)[:, None] * B + np.arange(B)[None, :]).ravel()
+    arr = ticks if np.ndim(ticks) == 0 else np.repeat(ticks, B)
+    eng.add(flat, fid, np.repeat(cx, B), arr)
+
+
+def _jobs_block(task: _JobsTask, shared: _JobsShared,
+                tick_done: Callable[[int], None] | None = None) -> _JobsPart:
+    """One block of B jobs-mode replicas for all ticks (flat agents r * n + i)."""
+    scenario, ticks, B = task['scenario'], task['ticks'], task['count']
+    n = scenario.n
+    run = _JobsBlock(scenario, shared, task)
+    eng = _jobs_engine(shared, n, B)
+    net = run.net
+    jobs, bounds, step = shared.jobs, shared.bounds, scenario.protocol.step
+    profile = scenario.agents.productivity_start is not None
+    arrived = float(jobs.complexities[:bounds[1]].sum())
+    q = eng.queued_work()
+    hist = np.repeat(q[None, :], net.D, axis=0)
+    for t in range(ticks + 1):
+        run.observe(t, eng, q, arrived)
+        if t == ticks:
+            break
+        if profile:
+            net.set_productivity(scenario.agents.productivity_at(t))
+        if task['redistribution']:
+            run.transfer(eng, hist, q * net.invp_flat, t, float(step.at(t)))
+        eng.serve(net.p_flat, t + 1)
+        lo, hi = bounds[t + 1], bounds[t + 2]
+        if hi > lo:
+            _add_jobs(eng, n, B, jobs.agents[lo:hi], shared.init.count + np.arange(lo, hi),
+                      jobs.complexities[lo:hi], jobs.ticks[lo:hi])
+            arrived += float(jobs.complexities[lo:hi].sum())
+        q = eng.queued_work()
+        if net.D > 1:
+            hist[1:] = hist[:-1]
+        hist[0] = q
+        if profile:
+            net.set_productivity(scenario.agents.productivity_at(t + 1))
+        if tick_done is not None:
+            tick_done(t + 1)
+    return run.part(eng, task['keep_engine'])
+
+
+class _JobsBlock:
+    """The records of one jobs-mode block and its per-tick steps (observe, transfer)."""
+
+    def __init__(self, scenario: Scenario, shared: _JobsShared, task: _JobsTask) -> None:
+        n, B, ticks = scenario.n, task['count'], task['ticks']
+        self.n, self.B, self.shared = n, B, shared
+        self.net = _Network(scenario, B, noise_sampling='link')
+        self.one = _Network(scenario, 1, noise_sampling='link')  # draws as a lone replica
+        base = scenario.rng(PROTOCOL_STREAM).spawn(task['first'] + B)
+        self.rngs = base[task['first']:]  # == _block_rng(scenario, first + r)
+        self.rec = _record_ticks(ticks, task['record_every'])
+        self.k = 0
+        self.loads: np.ndarray = np.zeros((len(self.rec), B, n), dtype=task['record_dtype'])
+        self.queues: np.ndarray = np.zeros((len(self.rec), B, n), dtype=task['record_dtype'])
+        self.metrics = _Metrics(ticks, B, extra=_JOBS_EXTRA)
+        self.distance = None if shared.ref is None else np.zeros((ticks + 1, B))
+        self.moved_jobs = np.zeros(B, dtype=np.int64)
+        self.moved_work = np.zeros(B)
+
+    def _per_replica(self, v: np.ndarray) -> np.ndarray:
+        return v.reshape(self.B, self.n).sum(axis=1)
+
+    def observe(self, t: int, eng: JobQueues, q: np.ndarray, arrived: float) -> None:
+        """Record tick t: metrics, loads and queues, the distance to the averaged model."""
+        B, n, net = self.B, self.n, self.net
+        x = q * net.invp_flat
+        x2, q2 = x.reshape(B, n), q.reshape(B, n)
+        self.metrics.record(t, q2, float(net.p.sum()), x2, np.full(B, arrived),
+                            self._per_replica(eng.served_work), np.zeros(B), np.zeros(B))
+        a = self.metrics.a
+        a['jobs_in_queue'][t] = self._per_replica(eng.queued_count())
+        a['jobs_arrived'][t] = self._per_replica(eng.arrived_count)
+        a['jobs_completed'][t] = self._per_replica(eng.completed_count)
+        a['jobs_moved'][t] = self.moved_jobs
+        a['work_moved'][t] = self.moved_work
+        if self.k < len(self.rec) and self.rec[self.k] == t:
+            self.loads[self.k] = x2
+            self.queues[self.k] = q2
+            self.k += 1
+        if self.distance is not None and self.shared.ref is not None:
+            ref = self.shared.ref[t]
+            dist = self.distance[t]
+            for r in range(B):  # one dot per replica: the same rounding as a lone replica
+                d = x[r * n:(r + 1) * n] - ref
+                dist[r] = float(d @ d)
+
+    def transfer(self, eng: JobQueues, hist: np.ndarray, x: np.ndarray, t: int,
+                 alpha: float) -> None:
+        """One tick's transfers of every replica of the block, in one ``transfer`` call.
+
+        The links are laid out replica by replica, each replica's in the order it uses
+        alone (fixed links, then the extra links b -> a and a -> b), and each replica
+        draws its round-ups from its own stream after its network draws, as alone.
+        """
+        B, net = self.B, self.net
+        draws = _draw_lone(self.one, self.rngs)
+        own = draws.noise_own
+        x_own = x if np.ndim(own) == 0 else (hist[0] + own) * net.invp_flat
+        src, dst, amt = [], [], []
+        for g in net.groups(draws):
+            y_nb, y_own = net.measured(g, hist, x_own)
+            f = protocol.link_flows(alpha, net.p_flat[g.dst], g.b, y_nb, y_own, g.open)
+            give = f > 0  # source j -> target i; negative: i -> j
+            src.append(np.where(give, g.src, g.dst).reshape(B, -1))
+            dst.append(np.where(give, g.dst, g.src).reshape(B, -1))
+            amt.append(np.abs(f).reshape(B, -1))
+        src_a, dst_a, amt_a = (np.concatenate(v, axis=1) for v in (src, dst, amt))
+        keep = amt_a > 0
+        per = keep.sum(axis=1)
+        if not per.any():
+            return
+        ru = np.concatenate([rng.random(int(k)) for rng, k in zip(self.rngs, per) if k])
+        mv = eng.transfer(src_a[keep], dst_a[keep], amt_a[keep], tick=t, round_up=ru)
+        ends = np.cumsum(per)
+        for r in np.flatnonzero(per):
+            lo, hi = int(ends[r] - per[r]), int(ends[r])
+            self.moved_jobs[r] += int(mv.count[lo:hi].sum())
+            self.moved_work[r] += float(mv.work[lo:hi].sum())
+
+    def part(self, eng: JobQueues, keep_engine: bool) -> _JobsPart:
+        """The block's records, makespans and sojourn times (and engine, or its check)."""
+        B, shared = self.B, self.shared
+        table = eng.jobs()
+        rep = table.job_ids % B
+        order = np.argsort(rep, kind='stable')  # by replica, slot order within
+        done = table.completion_ticks >= 0
+        sojourn = (table.completion_ticks - table.arrival_ticks)[order][done[order]]
+        last = np.full(B, -1, dtype=np.int64)
+        np.maximum.at(last, rep, table.completion_ticks)
+        all_done = (self._per_replica(eng.completed_count)
+                    == self._per_replica(eng.arrived_count))
+        last_arrival = int(shared.jobs.ticks[-1]) if shared.jobs.count else 0
+        makespan = np.where(all_done & (last >= last_arrival), np.maximum(last, 0), -1)
+        if shared.total_jobs == 0:
+            makespan[:] = 0
+        if not keep_engine:
+            eng.check()
+        return {'metrics': self.metrics.a, 'loads': self.loads, 'queues': self.queues,
+                'makespan': makespan.astype(np.int64), 'distance': self.distance,
+                'record_ticks': self.rec,
+                'sojourn': sojourn, 'engine': eng if keep_engine else None}
+
+
+def _draw_lone(one: _Network, rngs: list[np.random.Generator]) -> _Draws:
+    """Each replica's ``one.draw(rng)`` (a lone replica's network), as one block's draws.
+
+    The common case (no random extra links, link probabilities and delays all 0, 1/2 or
+    1) makes the same generator calls per replica as ``_Network.draw`` and decodes the
+    bits for all replicas at once; any other network calls ``draw`` per replica.
+    """
+    if not _lone_fast(one):
+        return _merge_draws([one.draw(rng) for rng in rngs], one.n)
+    B, Ef, n = len(rngs), one.Ef, one.n
+    nbytes = (Ef + 7) // 8
+    draw_open, draw_delay = not one.all_open, one.D > 1
+    kind, so, sn = one.noise_kind, one.sigma_own, one.sigma_nb
+    noise = protocol.noise if one.noisy else None
+    ob: list[bytes] = []
+    db: list[bytes] = []
+    own: list[np.ndarray | float] = []
+    fix: list[np.ndarray | float] = []
+    for rng in rngs:  # the calls of _Network.draw, in its order
+        if draw_open:
+            ob.append(rng.bytes(nbytes))
+        if draw_delay:
+            db.append(rng.bytes(nbytes))
+        if noise is not None:
+            own.append(noise(rng, kind, so, n))
+            fix.append(noise(rng, kind, sn, Ef))
+
+    def bits(chunks: list[bytes]) -> np.ndarray:  # _random_bits of each replica, (B, Ef)
+        raw = np.frombuffer(b''.join(chunks), dtype=np.uint8).reshape(B, nbytes)
+        return np.unpackbits(raw, axis=1, count=Ef)
+
+    open_fixed = None
+    if draw_open:  # _categorical with thresholds 0, 1/2, 1: open iff U < p
+        c = one.open_cum[0]
+        open_fixed = (np.where(c <= 0.0, 1, np.where(c >= 1.0, 0, bits(ob))) == 0).ravel()
+    delay = bits(db).ravel() if draw_delay else None
+    cat = _concat_or_scalar
+    return _Draws(open_fixed, None, None, delay, None, cat(own) if own else 0.0,
+                  cat(fix) if fix else 0.0, 0.0, None)
+
+
+def _lone_fast(one: _Network) -> bool:
+    """Whether ``_draw_lone`` can decode a lone replica's draws for all replicas at once."""
+    p = one.open_cum
+    half = bool(np.all((p == 0.0) | (p == 0.5) | (p == 1.0)))
+    return one.K == 0 and one.Ef > 0 and half and (one.D == 1 or one.delay_half)
+
+
+def _concat_or_scalar(arrays: list[Any]) -> Any:
+    """One array from per-replica arrays; None or a scalar (no noise) stays as it is."""
+    if arrays[0] is None or np.ndim(arrays[0]) == 0:
+        return arrays[0]
+    return np.concatenate(arrays)
+
+
+def _merge_draws(parts: list[_Draws], n: int) -> _Draws:
+    """Lone replicas' draws as the draws of one block (``_Draws``' flat layout)."""
+    cat = _concat_or_scalar
+    p0 = parts[0]
+    out = _Draws(cat([p.open_fixed for p in parts]), None, None,
+                 cat([p.delay_fixed for p in parts]), None,
+                 cat([p.noise_own for p in parts]), cat([p.noise_fixed for p in parts]),
+                 0.0, None)
+    if p0.pair_a is not None:
+        K = len(p0.pair_a)
+        offs = np.arange(len(parts), dtype=np.int64) * n
+        a = np.concatenate([p.pair_a for p in parts]).reshape(-1, K) + offs[:, None]
+        b = np.concatenate([p.pair_b for p in parts]).reshape(-1, K) + offs[:, None]
+        out.pair_a, out.pair_b = a.ravel(), b.ravel()
+        out.pair_ab = np.concatenate((out.pair_a, out.pair_b, out.pair_a))
+        if p0.delay_extra is not None:  # per replica [b -> a (K), a -> b (K)]
+            dx: list[np.ndarray] = [p.delay_extra for p in parts]  # type: ignore[misc]
+            out.delay_extra = np.concatenate([d[:K] for d in dx] + [d[K:] for d in dx])
+        if isinstance(p0.noise_extra, np.ndarray):
+            nx: list[np.ndarray] = [p.noise_extra for p in parts]  # type: ignore[misc]
+            out.noise_extra = np.concatenate([w[:K] for w in nx] + [w[K:] for w in nx])
+        else:
+            out.noise_extra = p0.noise_extra
+    return out
+
+
+def _jobs_result(scenario: Scenario, shared: _JobsShared, parts: list[_JobsPart], *,
+                 replicas: int, ticks: int, redistribution: bool, workers: int,
+                 wall: float) -> SimResult:
+    """The run's result from its blocks (sojourn statistics over all completed jobs)."""
+    so = np.concatenate([p['sojourn'] for p in parts])
+    sojourn: Sojourn | None = None
+    if so.size:
+        sojourn = {'completed': int(so.size), 'mean': float(so.mean()),
+                   'median': float(np.median(so)), 'p95': float(np.percentile(so, 95)),
+                   'max': float(so.max())}
+    distance = None
+    theory_out = None
+    if shared.ref is not None:
+        distance = np.concatenate([p['distance'] for p in parts], axis=1)
+        mse_sum = np.zeros(ticks + 1)
+        for r in range(replicas):  # replica after replica, as the sum always ran
+            mse_sum += distance[:, r]
+        theory_out = _theory_fit(shared.ref, mse_sum / replicas, scenario.n, distance)
+    arriving = int(shared.bounds[ticks + 1])
+    metrics = {k: np.concatenate([p['metrics'][k] for p in parts], axis=1)
+               for k in parts[0]['metrics']}
+    engines = [p['engine'] for p in parts if p['engine'] is not None]
+    extra: SimExtra = {'noise_sampling': 'link', 'arriving_jobs': arriving,
+                       'initial_jobs': shared.init.count}
+    if replicas > 1:
+        extra['workers'] = workers
+        extra['replica_blocks'] = len(parts)
+    return SimResult(scenario=scenario, mode='jobs', redistribution=redistribution,
+                     replicas=replicas, ticks=ticks,
+                     record_ticks=parts[0]['record_ticks'],
+                     loads=np.concatenate([p['loads'] for p in parts], axis=1),
+                     queues=np.concatenate([p['queues'] for p in parts], axis=1),
+                     metrics=metrics,
+                     makespan=np.concatenate([p['makespan'] for p in parts]),
+                     jobs=shared.init.count + arriving, wall_s=wall, sojourn=sojourn,
+                     theory=theory_out, engines=engines, extra=extra)
 
 
 # -- the reference: one Python loop per agent ---------------------------------------------

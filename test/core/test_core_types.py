@@ -104,7 +104,7 @@ def test_summary_optional_keys_are_optional_at_run_time():
     # total=False classes, not NotRequired in a string annotation (which 3.11 cannot see)
     assert sim.SimSummary.__optional_keys__ == {
         'final_jobs_in_queue', 'sojourn', 'theory', 'noise_sampling', 'workers',
-        'replica_blocks', 'arriving_jobs', 'initial_jobs'}
+        'replica_blocks', 'arriving_jobs', 'initial_jobs', 'bands'}
     assert sim.SimExtra.__optional_keys__ == set(get_type_hints(sim.SimExtra))
     assert 'makespan' in sim.SimSummary.__required_keys__
 
