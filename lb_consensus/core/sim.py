@@ -40,7 +40,7 @@ were balanced, which is what the protocol chases). Then
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 import json
 from pathlib import Path
@@ -898,12 +898,9 @@ def _simulate_fluid(scenario: Scenario, *, replicas: int, ticks: int, redistribu
     bar = _Progress(ticks * len(tasks), enabled=progress, label=f'{scenario.name} paper')
     parts: list[_FluidPart] = []
     if workers > 1 and len(tasks) > 1:
-        import multiprocessing as mp
-        method = 'fork' if 'fork' in mp.get_all_start_methods() else 'spawn'
-        with mp.get_context(method).Pool(min(workers, len(tasks))) as pool:
-            for part in pool.imap(_fluid_block_task, tasks):
-                parts.append(part)
-                bar.update(ticks * len(parts))
+        for part in _in_processes(_fluid_block_task, tasks, workers):
+            parts.append(part)
+            bar.update(ticks * len(parts))
     else:
         for b, task in enumerate(tasks):
             def tick_done(t: int, done: int = b * ticks) -> None:
@@ -955,6 +952,14 @@ def _tune_malloc() -> None:
         libc.mallopt(-3, 4 << 20)  # M_MMAP_THRESHOLD
     except (OSError, AttributeError):
         pass
+
+
+def _in_processes(task_fn: Any, tasks: list[Any], workers: int) -> Iterator[Any]:
+    """``task_fn`` of each task in up to ``workers`` processes, the results in task order."""
+    import multiprocessing as mp
+    method = 'fork' if 'fork' in mp.get_all_start_methods() else 'spawn'
+    with mp.get_context(method).Pool(min(workers, len(tasks))) as pool:
+        yield from pool.imap(task_fn, tasks)
 
 
 def _fluid_block_task(task: _FluidTask) -> _FluidPart:
@@ -1080,12 +1085,9 @@ def _simulate_jobs(scenario: Scenario, *, replicas: int, ticks: int, redistribut
     bar = _Progress(ticks * replicas, enabled=progress, label=f'{scenario.name} jobs')
     parts: list[_JobsPart] = []
     if workers > 1 and len(tasks) > 1:
-        import multiprocessing as mp
-        method = 'fork' if 'fork' in mp.get_all_start_methods() else 'spawn'
-        with mp.get_context(method).Pool(min(workers, len(tasks))) as pool:
-            for part in pool.imap(_jobs_block_task, tasks):
-                parts.append(part)
-                bar.update(ticks * int(first[len(parts)]))
+        for part in _in_processes(_jobs_block_task, tasks, workers):
+            parts.append(part)
+            bar.update(ticks * int(first[len(parts)]))
     else:
         for task in tasks:
             def tick_done(t: int, done: int = ticks * task['first'],
