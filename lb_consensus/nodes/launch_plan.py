@@ -162,32 +162,26 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
         p.parameters[f'{ALL_NAMESPACES}/bag_recorder'] = {'bag': str(bag)}
     head = (['-r', f'__ns:={ns}'] if ns else [])
 
-    def args(*sections: str, node_params: tuple[str, ...] = ()) -> list[str]:
-        """The ROS arguments of a process: its namespace, then its parameters."""
+    def args(*taken: dict[str, Any], node_params: tuple[str, ...] = ()) -> list[str]:
+        """The ROS arguments of a process: its namespace, then its parameters: the files,
+        or ``-p`` for each of the ``taken`` parameters (those the node declares)."""
         if params_file is not None:
             files = [a for f in (params_file, *user_params) for a in ('--params-file', str(f))]
             return head + files + list(node_params)
-        flat = {k: v for sec in sections for k, v in p.parameters.get(sec, {}).items()}
+        flat = {k: v for d in taken for k, v in d.items()}
         return head + [a for k, v in flat.items() for a in ('-p', f'{k}:={_value(v)}')] + \
             list(node_params)
     _agents(p, scenario, agents, per_process, args, parameter_services)
     common = {k: run[k] for k in ('scenario', 'summary')}
-    if params_file is None:  # -p: only what the node takes (the file has one section)
-        p.parameters['_common'] = common
-    sections = (ALL_NODES,) if params_file is not None else ('_common',)
-    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(*sections)])
+    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(common)])
     if job_source:
         source = {'journal_dir': str(journal)} if journal is not None else {}
-        p.parameters['_source'] = source
-        p.add('job_source', [executable('job_source'), '--ros-args',
-                             *args(*sections, '_source')])
+        p.add('job_source', [executable('job_source'), '--ros-args', *args(common, source)])
     if bag is not None:
         p.add('bag_recorder', [executable('bag_recorder'), '--ros-args',
-                               *args(f'{ALL_NAMESPACES}/bag_recorder')])
+                               *args(p.parameters[f'{ALL_NAMESPACES}/bag_recorder'])])
     if start is not None:
         _coordinator(p, start, bag is not None, args)
-    for private in ('_common', '_source'):
-        p.parameters.pop(private, None)
     return p
 
 
@@ -206,10 +200,7 @@ def _coordinator(p: Plan, start: Start, recorder: bool,
     p.parameters[f'{ALL_NAMESPACES}/run_coordinator'] = coord
     run = {k: v for k, v in p.parameters[ALL_NODES].items() if k not in (
         'wait_for_start', 'journal_dir')}
-    p.parameters['_coordinator'] = run
-    p.add('run_coordinator', [executable('run_coordinator'), '--ros-args',
-                              *args('_coordinator', f'{ALL_NAMESPACES}/run_coordinator')])
-    p.parameters.pop('_coordinator')
+    p.add('run_coordinator', [executable('run_coordinator'), '--ros-args', *args(run, coord)])
 
 
 def _agents(p: Plan, scenario: Scenario, agents: list[int] | None, per_process: int,
@@ -220,7 +211,8 @@ def _agents(p: Plan, scenario: Scenario, agents: list[int] | None, per_process: 
         for i in ids:
             p.add(f'agent_{i}', [executable('load_agent'), '--ros-args', '-r',
                                  f'__node:=load_agent_{i}',
-                                 *args(ALL_NODES, node_params=('-p', f'agent_id:={i}'))])
+                                 *args(p.parameters[ALL_NODES],
+                                      node_params=('-p', f'agent_id:={i}'))])
         return
     services = [] if parameter_services else ['--parameter-services', 'off']
     for first, last in _ranges(ids):
@@ -228,7 +220,7 @@ def _agents(p: Plan, scenario: Scenario, agents: list[int] | None, per_process: 
             hi = min(lo + per_process - 1, last)
             p.add(f'agents_{lo}-{hi}', [executable('agent_host'), '--agents', f'{lo}-{hi}',
                                         '--executor', 'events', *services, '--ros-args',
-                                        *args(ALL_NODES)])
+                                        *args(p.parameters[ALL_NODES])])
 
 
 def _value(v: Any) -> str:
