@@ -22,10 +22,10 @@ a run-wide change of the protocol from a named tick through the run coordinator.
     one ``set_parameters_atomically`` on ``<NS>/run_coordinator``: ``tune_at_tick=T``
     (omitted: the coordinator picks the next safe tick) and the pairs, NAME one of
     ``step_size`` (a float > 0), ``redistribution`` (true or false), ``fault_drop``,
-    ``fault_duplicate`` (floats in [0, 1)). Every agent applies them from that tick. Prints
-    the coordinator's reason; rclpy's parameter service drops the reason of an accepted set,
-    so then it prints the line from the RunTuning the coordinator publishes on
-    ``<NS>/lb/tuning``, e.g. ``step_size=0.05 from tick 240 (RunTuning 1)``.
+    ``fault_duplicate`` (floats in [0, 1)). Every agent applies them from that tick.
+    rclpy's parameter service drops the reason of an accepted set, so it prints the line
+    from the RunTuning the coordinator publishes on ``<NS>/lb/tuning``, e.g.
+    ``step_size=0.05 from tick 240 (RunTuning 1)``.
 
 NODE is a node name, ``load_agent_3`` or ``/run_a/load_agent_3``; a relative one is resolved
 in ``--namespace NS`` (default the root; for ``tune`` the run's namespace). ``--timeout S``
@@ -481,9 +481,6 @@ def _tune(ns: str, timeout: float, tick: int | None, pairs: dict[str, Any]) -> i
             sent = ', '.join(f'{k}={show(v)}' for k, v in wanted.items())
             raise ParamError(f'set {sent} on {coordinator} refused: '
                              f'{result.reason or "no reason given"}')
-        if result.reason:
-            print(result.reason)
-            return 0
         found: list = []
 
         def answered() -> bool:
@@ -505,7 +502,9 @@ def _tune(ns: str, timeout: float, tick: int | None, pairs: dict[str, Any]) -> i
 
 def _answers(m, tick: int | None, pairs: dict[str, Any], sent_ns: int) -> bool:
     """Whether RunTuning ``m`` is the coordinator's answer to this request."""
-    stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+    from lb_consensus.nodes.common import stamp_to_ns
+
+    stamp = stamp_to_ns(m.header.stamp)
     if stamp and stamp < sent_ns - STAMP_SLACK_NS:
         return False
     if tick is not None and m.from_tick != tick:

@@ -80,11 +80,11 @@ class _Host(Node):
             self.timer = self.create_timer(self.agents[0]._poll_period(), self._on_timer)
 
     def _on_tuning(self, msg: RunTuning) -> None:
-        new = [agent.on_tuning(msg) for agent in self.agents]
-        if any(new):
-            change = tuning_from_msg(msg)
+        change = tuning_from_msg(msg)
+        new = sum(agent.tune(change) for agent in self.agents)
+        if new:
             self.get_logger().info(f'tuning {change.sequence} from tick {change.from_tick} for '
-                                   f'{sum(new)} agents: {describe_tuning(change)}')
+                                   f'{new} agents: {describe_tuning(change)}')
 
     def _on_topology(self, msg: TopologyUpdate) -> None:
         src = np.asarray(msg.source_agents, dtype=np.int64)

@@ -42,7 +42,8 @@ from rclpy.parameter import Parameter
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.core import workload
-from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused
+from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused, \
+    Tuning
 from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
     ParameterRecord, RunClock, run_node, stamp_to_ns
@@ -108,8 +109,7 @@ class LoadAgent(Node):
                                      CONTROL_QOS)
             self.create_subscription(RunControl, topics.CONTROL_TOPIC, self.on_control,
                                      RUN_CONTROL_QOS)
-            self.create_subscription(RunTuning, topics.TUNING_TOPIC,
-                                     lambda msg: None if self.on_tuning(msg) else None,
+            self.create_subscription(RunTuning, topics.TUNING_TOPIC, self.on_tuning,
                                      TUNING_QOS)
             self._timer = self.create_timer(self._poll_period(), self.on_timer)
             self.diagnostics = DiagnosticsPublisher(self, [self], self.diag_period,
@@ -367,9 +367,12 @@ class LoadAgent(Node):
             self._timer.cancel()
             self._timer = self.create_timer(self._poll_period(), self.on_timer)
 
-    def on_tuning(self, msg: RunTuning) -> bool:
-        """A run-wide change (from run_coordinator): applied from its tick; True if new."""
-        change = tuning_from_msg(msg)
+    def on_tuning(self, msg: RunTuning) -> None:
+        """A RunTuning of the run coordinator (lb/tuning)."""
+        self.tune(tuning_from_msg(msg))
+
+    def tune(self, change: Tuning) -> bool:
+        """A run-wide change, applied from its tick; True if new (its host logs it once)."""
         try:
             new = self.core.tune(change)
         except ValueError as err:
