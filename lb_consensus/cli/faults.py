@@ -246,6 +246,20 @@ class _Journal(TypedDict):
     pending: int  # jobs in its unacknowledged transfers
 
 
+def _applied_after_journal(run: Run, path: Path) -> int:
+    """Jobs of arrival batches the agent applied after its last commit and died before
+    acknowledging: the bag infers them at the agent (its LoadStamped counted them), its
+    journal does not have them, and the job source still holds them as unacknowledged."""
+    from lb_consensus.core.journal import Journal
+
+    last = Journal(path.parent, VICTIM).load() if path.exists() else None
+    journaled = set(last[1].get('batches', [])) if last is not None else set()
+    A = run.arrivals
+    sizes = np.bincount(A['job_batch'], minlength=len(A['batch_id']))
+    return int(sum(sizes[r] for r in run.arrived_jobs['acks_inferred'].tolist()
+                   if int(A['target'][r]) == VICTIM and int(A['batch_id'][r]) not in journaled))
+
+
 def _journal_jobs(path: Path) -> tuple[_Journal, list[int]]:
     """Jobs held in an agent's journal: its queue and its unacknowledged transfers; and the
     ids of the completions still in its outbox (done, maybe never reported)."""
@@ -368,14 +382,18 @@ def _dead_journal(run: Run, led: Mapping[str, Any], logs: Path,
     Plus the completions of its last tick, if it died before reporting them; its pending
     transfers the bag shows accepted are the receivers' (a restart resolves them), the
     others are in flight."""
-    held, outbox_completed = _journal_jobs(logs / 'journal' / f'agent_{VICTIM}.sqlite')
+    path = logs / 'journal' / f'agent_{VICTIM}.sqlite'
+    held, outbox_completed = _journal_jobs(path)
     unreported = len(set(outbox_completed) - set(run.completions['id'].tolist()))
+    unjournaled = _applied_after_journal(run, path)
     there = led['held_at_end'][VICTIM]
     return {'held_by_dead_journal': held['queued'],
             'dead_journal': {**held, 'completed_unreported': unreported,
+                             'applied_after_last_commit': unjournaled,
                              'bag_queued_there': there['queued'],
                              'bag_in_flight_from_it': there['in_flight_from']},
-            'journal_matches_bag': held['queued'] + unreported == there['queued'],
+            'journal_matches_bag': held['queued'] + unreported + unjournaled ==
+            there['queued'],
             'consensus_among': agents}
 
 
