@@ -1,6 +1,8 @@
 """The averaged models of the paper for a scenario: A_max, spectra, x*, T(eps), A3, trajectories.
 
-Pure numpy/scipy. Everything is computed for two *variants* of the averaged generator:
+Pure numpy/scipy (scipy imported where it is used: the ODE, A3 and decreasing steps, so that
+lb-sim's averaged-model reference does not load it). Everything is computed for two
+*variants* of the averaged generator:
 
 - ``printed``: the matrix R the paper prints for the six-node case (eq. Nat_14): off-diagonal
   entries P(j -> i) b^{ij} with the paper's weights b^{ij} = p_j / p_i, diagonal
@@ -27,12 +29,11 @@ profile is not modelled).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import math
 from typing import get_args, Literal, TypedDict
 
 import numpy as np
-from scipy import integrate, sparse, special
-from scipy.sparse import csgraph
 
 from lb_consensus.core.protocol import edge_weights
 from lb_consensus.core.scenario import (Mode, Scenario, ScenarioError, StepKind, StepSize,
@@ -333,6 +334,126 @@ def _first_row(scenario: Scenario, variant: Variant) -> np.ndarray:
     return np.concatenate(list(generator_blocks(scenario, variant=variant)), axis=1)
 
 
+# The averaged discrete model of a fluid scenario with at least this many agents applies
+# its generator without the dense first block row (``_FluidGenerator``: ring_1024's row is
+# 16 MB, read every tick); smaller scenarios keep the dense product, bit for bit.
+STRUCTURED_MIN_N = 256
+LOW_RANK_RTOL = 1e-13  # max |B - Q V| / max |B| a low-rank weight matrix must meet
+LOW_RANK_RANKS = (16, 32, 64)  # the ranks tried: a random range of B, checked entrywise
+
+
+def _generator(scenario: Scenario, variant: Variant) -> Callable[[np.ndarray], np.ndarray]:
+    """z -> [G_0, .., G_dmax] z (z = [x_t, .., x_{t-dmax}] flat): ``_FluidGenerator`` for
+    the protocol variant in paper mode from STRUCTURED_MIN_N agents, else the dense row."""
+    if (variant == 'protocol' and scenario.protocol.mode == 'paper'
+            and scenario.n >= STRUCTURED_MIN_N):
+        return _FluidGenerator(scenario)
+    return _first_row(scenario, variant).__matmul__
+
+
+def _sparse_pairs(scenario: Scenario, c: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(targets i, sources j, P(j -> i), p_k^{ij} (K, m)) of the pairs i != j whose entry
+    differs from the uniform one: the fixed links and the per-link delay overrides.
+
+    As ``link_probabilities`` and ``delay_probabilities``: the last of repeated links and
+    of repeated overrides wins; a pair that only has an override keeps probability ``c``.
+    """
+    n = scenario.n
+    src, dst, prob = scenario.links.edge_arrays(n)
+    keys, first = np.unique((dst * n + src)[::-1], return_index=True)
+    P = prob[::-1][first]
+    keep = keys // n != keys % n
+    keys, P = keys[keep], P[keep]
+    over = {int(t) * n + int(s): ps
+            for s, t, ps in scenario.measurement.link_delay_probabilities if s != t}
+    if over:
+        extra = np.setdiff1d(np.fromiter(over, dtype=np.int64, count=len(over)), keys)
+        keys = np.concatenate([keys, extra])
+        P = np.concatenate([P, np.full(len(extra), c)])
+    base = np.asarray(scenario.measurement.delay_probabilities, dtype=float)
+    pk = np.repeat(base[:, None], len(keys), axis=1)
+    if over:
+        where = {k: e for e, k in enumerate(keys.tolist())}
+        for key, ps in over.items():
+            pk[:, where[key]] = ps
+    return keys // n, keys % n, P, pk
+
+
+def _low_rank(m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(Q, V) with m = Q V within LOW_RANK_RTOL entrywise (Q an orthonormal basis of a
+    random range of m), or None when no rank of LOW_RANK_RANKS below n / 2 does it.
+
+    The random test matrix comes from a fixed seed: the same m, the same factors.
+    """
+    scale = float(np.abs(m).max())
+    rng = np.random.default_rng(0)
+    for r in LOW_RANK_RANKS:
+        if 2 * r > min(m.shape):
+            break
+        q, _ = np.linalg.qr(m @ rng.standard_normal((m.shape[1], r)))
+        v = q.T @ m
+        if float(np.abs(m - q @ v).max()) <= LOW_RANK_RTOL * scale:
+            return q, v
+    return None
+
+
+class _FluidGenerator:
+    """z -> [G_0, .., G_dmax] z for the protocol variant in paper mode, no dense row.
+
+    G_k = A_k - [k = 0] diag(d), d_i = sum_k sum_j A_k[i, j] (``generator_blocks``). Every
+    pair j -> i (i != j) not listed has the extra-pair probability c (``ring_random``; 0
+    for listed links) and the base delay probabilities p_k, so A_k = c p_k (B - diag B)
+    + S_k with B[i, j] = b^{ij} for all pairs and S_k sparse: on the fixed links and the
+    per-link delay overrides, their entry of A_k minus the uniform one. B is applied as a
+    low-rank Q V when that holds within LOW_RANK_RTOL (``_low_rank``; harmonic weights on
+    productivities in [0.5, 1.5]: rank 9, paper and unit weights: rank 1), else densely.
+    Equal to the dense product up to rounding and LOW_RANK_RTOL (tested to 1e-9).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        n = self.n = scenario.n
+        p = np.asarray(scenario.agents.productivity, dtype=float)
+        rule = scenario.protocol.weights
+        self.base = np.asarray(scenario.measurement.delay_probabilities, dtype=float)
+        K = self.base.size
+        self.c = c = scenario.links.extra_pair_probability(n)
+        rows, cols, P, pk = _sparse_pairs(scenario, c)
+        b = edge_weights(rule, p[cols], p[rows])
+        corr = pk * (P * b)[None, :] - (c * self.base)[:, None] * b[None, :]  # (K, m)
+        self.rows = np.tile(rows, K)
+        self.cols = (cols[None, :] + n * np.arange(K)[:, None]).ravel()
+        self.vals = corr.ravel()
+        d = np.bincount(rows, weights=corr.sum(axis=0), minlength=n)
+        self.low: tuple[np.ndarray, np.ndarray] | None = None
+        self.dense: np.ndarray | None = None
+        if c > 0:
+            B = edge_weights(rule, p[None, :], p[:, None])
+            self.diag = np.diagonal(B).copy()
+            d += c * float(self.base.sum()) * (B.sum(axis=1) - self.diag)
+            self.low = _low_rank(B)
+            self.dense = B if self.low is None else None
+        self.d = d
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        n = self.n
+        out = np.bincount(self.rows, weights=self.vals * z[self.cols], minlength=n)
+        if self.c > 0:
+            w = self.base[0] * z[:n]
+            for k in range(1, self.base.size):
+                w += self.base[k] * z[k * n:(k + 1) * n]
+            if self.low is not None:
+                bw = self.low[0] @ (self.low[1] @ w)
+            else:
+                assert self.dense is not None
+                bw = self.dense @ w
+            bw -= self.diag * w
+            bw *= self.c
+            out += bw
+        out -= self.d * z[:n]
+        return out
+
+
 def _shift(n: int, dmax: int) -> np.ndarray:
     """U of eq. Nat_9: x_t stays, x_{t-k} <- x_{t-k+1}."""
     nb = n * (dmax + 1)
@@ -547,6 +668,8 @@ def ticks_for_tau(step: StepSize, tau: float) -> tuple[float | None, int | None]
         exact = tau / step.alpha
         return exact, int(math.ceil(exact - 1e-9))
 
+    from scipy import special
+
     def tau_at(t: float) -> float:
         return step.a * float(special.digamma(t + step.b) - special.digamma(step.b))
 
@@ -594,6 +717,9 @@ def a3_check(scenario: Scenario) -> A3Check:
     in from outside; its smallest agent is reported as the root (every agent is reachable
     from it following source -> target).
     """
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
     prob = link_probabilities(scenario)
     adj = sparse.csr_matrix((prob.T > 0).astype(np.int8))  # adj[j, i]: link j -> i
     count, labels = csgraph.connected_components(adj, directed=True, connection='strong')
@@ -632,7 +758,9 @@ def averaged_trajectory(scenario: Scenario, ticks: int | None = None, *,
     ``discrete``: Z_{t+1} = U Z_t + alpha_t G Z_t (eq. Nat_10_Zt) with the scenario's step
     schedule; Z_0 = X_0 = [x_0, .., x_0] (x_t = x_0 for t < 0, not the paper's 0: loads are
     not 0 before the start). ``ode``: dZ/dtau = K Z (eq. e2 on the extended state, K with
-    the current alpha_t in the shift rows) by scipy's solve_ivp, sampled at tau_t.
+    the current alpha_t in the shift rows) by scipy's solve_ivp, sampled at tau_t. The
+    discrete model of a large fluid scenario applies G without dense matrices
+    (``_FluidGenerator``, from STRUCTURED_MIN_N agents: equal within 1e-9 relative).
 
     ``service``: each agent serves p_i per tick, so its load drops by 1 per tick (the -1 of
     Nat_12; 1 / alpha_t per unit tau in the ODE) and loads are clipped at 0:
@@ -650,7 +778,6 @@ def averaged_trajectory(scenario: Scenario, ticks: int | None = None, *,
     n, dmax = scenario.n, scenario.measurement.max_delay
     p = np.asarray(scenario.agents.productivity, dtype=float)
     x0 = initial_loads(scenario, arrivals=arrivals)
-    row = _first_row(scenario, variant)
     alphas = np.asarray(scenario.protocol.step.at(np.arange(ticks)), dtype=float)
     drift = (mean_arrivals(scenario, ticks) / p[None, :] if arrivals
              else np.zeros((ticks, n))) - (1.0 if service else 0.0)
@@ -658,8 +785,9 @@ def averaged_trajectory(scenario: Scenario, ticks: int | None = None, *,
     out[0] = x0
     z = np.tile(x0, dmax + 1)
     if kind == 'discrete':
+        generator = _generator(scenario, variant)
         for t in range(ticks):
-            x = z[:n] + alphas[t] * (row @ z) + drift[t]
+            x = z[:n] + alphas[t] * generator(z) + drift[t]
             if service:
                 x = np.maximum(x, 0.0)
             z = np.concatenate([x, z[:n * dmax]])
@@ -668,6 +796,7 @@ def averaged_trajectory(scenario: Scenario, ticks: int | None = None, *,
     taus = scenario.protocol.step.tau(ticks)
     if ticks == 0:
         return out
+    row = _first_row(scenario, variant)
 
     def rhs(tau: float, state: np.ndarray) -> np.ndarray:
         t = min(max(int(np.searchsorted(taus, tau, side='right')) - 1, 0), ticks - 1)
@@ -678,6 +807,8 @@ def averaged_trajectory(scenario: Scenario, ticks: int | None = None, *,
         if dmax:
             d[n:] = (state[:-n] - state[n:]) / alphas[t]
         return d
+
+    from scipy import integrate
 
     scale = max(1.0, float(np.abs(x0).max()))
     sol = integrate.solve_ivp(rhs, (0.0, float(taus[-1])), z, method=method, t_eval=taus,
