@@ -687,9 +687,28 @@ class SimResult:
             arrays['theory_trajectory'] = self.theory['trajectory']
         if self.bands is not None:
             arrays.update(self.bands.arrays())
-        np.savez_compressed(out / 'sim.npz', **arrays)
+        _savez(out / 'sim.npz', arrays)
         (out / 'summary.json').write_text(json.dumps(self.summary(), indent=2) + '\n')
         return out
+
+
+NPZ_LEVEL = 1  # zlib level of sim.npz: about 2x faster than numpy's (6), ~10 % larger
+
+
+def _savez(path: Path, arrays: dict[str, Any]) -> None:
+    """``np.savez_compressed`` at zlib level NPZ_LEVEL: the same members, read by np.load.
+
+    (lb-sim on ring_1024, 64 replicas, 600 ticks, --record-every 10: 40 MB of arrays,
+    mostly the float32 loads and queues; level 6 wrote 14.6 MB in 1.0-1.1 s, level 1
+    16.1 MB in 0.5 s.)
+    """
+    import zipfile
+
+    with zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=NPZ_LEVEL) as zf:
+        for key, value in arrays.items():
+            with zf.open(f'{key}.npy', 'w', force_zip64=True) as f:  # as numpy's savez
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
 
 
 # -- progress on stderr -------------------------------------------------------------------

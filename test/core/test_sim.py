@@ -233,6 +233,25 @@ def test_save_writes_npz_and_summary(tmp_path):
     assert data['metric_err'].shape == (21, 2)
 
 
+def test_sim_npz_holds_what_savez_compressed_would(tmp_path):
+    import zipfile
+
+    res = simulate(SIX, replicas=3, ticks=30, record_every=4)
+    out = res.save(tmp_path / 'run')
+    ref = tmp_path / 'ref.npz'
+    arrays = {'record_ticks': res.record_ticks, 'loads': res.loads, 'queues': res.queues,
+              'makespan': res.makespan, **{f'metric_{k}': v for k, v in res.metrics.items()},
+              'theory_mse': res.theory['mse'], 'theory_trajectory': res.theory['trajectory']}
+    np.savez_compressed(ref, **arrays)
+    with np.load(out / 'sim.npz') as got, np.load(ref) as want:
+        assert got.files == want.files
+        for key in want.files:
+            assert got[key].dtype == want[key].dtype
+            np.testing.assert_array_equal(got[key], want[key])
+    with zipfile.ZipFile(out / 'sim.npz') as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+
+
 def _cli(argv, capsys):
     code = sim_cli.main(argv)
     out, err = capsys.readouterr()
