@@ -15,6 +15,10 @@ n), ``band_err``, ``band_max_dev``, ``band_distance`` (T+1, 5); ``band_stats`` n
 mean and the 1-99 % and 5-95 % bands, and Err(t)). ``loads`` stays (K, R, n).
 ``--workers W``: processes over the replica blocks, in both modes (the numbers do not
 depend on W).
+
+With bands, ``bands.png`` is drawn by a helper process forked at the start (``_Plotter``:
+it imports matplotlib while the run is set up and draws while sim.npz is written); where
+fork is missing, in this process after the run.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np  # noqa: E402
 from typing import Any, Mapping, TYPE_CHECKING  # noqa: E402
 
 from lb_consensus.cli.errors import command, Parser  # noqa: E402
-from lb_consensus.core.scenario import MODES, load_scenario  # noqa: E402
+from lb_consensus.core.scenario import MODES, load_scenario, Scenario  # noqa: E402
 
 if TYPE_CHECKING:
     from lb_consensus.core.ensemble import SimBands
@@ -117,43 +121,158 @@ def _text(summary: Mapping[str, Any], out: Path) -> str:
 def plot_bands(bands: SimBands, path: Path) -> None:
     """bands.png: per agent (the first PLOT_AGENTS) its mean load and the 1-99 % and 5-95 %
     bands over the replicas, and Err(t) the same way."""
+    _draw_bands(_bands_figure(bands.loads.shape[2]), bands, path)
+
+
+# bands.png's margins and gaps (inches): a fixed layout, not matplotlib's constrained one
+# (which measured every tick label and took half the plot's time); room for 7 pt tick
+# labels of up to ~12 characters on the left and ~6 between the panels
+_MARGINS = {'left': 1.0, 'right': 0.06, 'bottom': 0.42, 'top': 0.62}
+_SUPTITLE_Y = 0.1  # the figure title's top, inches below the figure's top
+_GAPS = (0.5, 0.62)  # between columns, between rows
+_PRE_TICKS = 10  # tick objects made per axis with the figure (the draw reuses them)
+# the x label's top below the panel, points, where matplotlib puts it under 7 pt tick
+# labels (tick 3.5 + pad 3.5 + 7 + labelpad 4); given, it need not measure the labels
+_XLABEL_DROP = 18.0
+
+
+def _bands_figure(n: int) -> tuple[Any, list[Any], int]:
+    """bands.png's figure for n agents before the data: (figure, panels, agents shown).
+
+    Everything that does not depend on the numbers (panels, titles, labels, tick objects),
+    so that ``_Plotter``'s helper builds it while the run goes on.
+    """
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+    from matplotlib.transforms import offset_copy
 
-    n = bands.loads.shape[2]
     shown = min(n, PLOT_AGENTS)
     cols = min(4, shown + 1)
     rows = -(-(shown + 1) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False,
-                             constrained_layout=True)
+    width, height = 3.6 * cols, 2.8 * rows
+    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
+    m = _MARGINS
+    ax_w = (width - m['left'] - m['right'] - (cols - 1) * _GAPS[0]) / cols
+    ax_h = (height - m['bottom'] - m['top'] - (rows - 1) * _GAPS[1]) / rows
+    fig.subplots_adjust(left=m['left'] / width, right=1 - m['right'] / width,
+                        bottom=m['bottom'] / height, top=1 - m['top'] / height,
+                        wspace=_GAPS[0] / ax_w, hspace=_GAPS[1] / ax_h)
     flat = list(axes.ravel())
-    i01, i05, i95, i99 = (bands.stat(k) for k in ('q01', 'q05', 'q95', 'q99'))
-    t = bands.record_ticks
+    titles = [f'agent {i}: load x_{i}' for i in range(shown)] + ['Err(t) (log scale)']
+    for ax, title in zip(flat, titles):
+        ax.set_title(title, fontsize=9, y=1.0)  # y given: no search for clashing labels
+        ax.set_xlabel('tick', fontsize=8)
+        ax.xaxis.set_label_coords(0.5, 0.0, transform=offset_copy(
+            ax.transAxes, fig, y=-_XLABEL_DROP, units='points'))
+        ax.yaxis.set_label_coords(0.0, 0.5)  # no y label: nothing to place
+        ax.tick_params(labelsize=7)
+        ax.xaxis.get_major_ticks(_PRE_TICKS)
+        ax.yaxis.get_major_ticks(_PRE_TICKS)
+    for extra in flat[shown + 1:]:
+        extra.set_visible(False)
+    return fig, flat, shown
 
-    def panel(ax: Any, ticks: Any, band: Any, title: str) -> None:
+
+def _draw_bands(figure: tuple[Any, list[Any], int], bands: SimBands, path: Path) -> None:
+    """Draw the bands into ``_bands_figure``'s figure and write it to ``path``."""
+    import matplotlib.pyplot as plt
+
+    fig, flat, shown = figure
+    n = bands.loads.shape[2]
+    i01, i05, i95, i99 = (bands.stat(k) for k in ('q01', 'q05', 'q95', 'q99'))
+
+    def panel(ax: Any, ticks: Any, band: Any) -> None:
         ax.fill_between(ticks, band[:, i01], band[:, i99], color='tab:blue', alpha=0.18,
                         lw=0, label='1-99 %')
         ax.fill_between(ticks, band[:, i05], band[:, i95], color='tab:blue', alpha=0.35,
                         lw=0, label='5-95 %')
         ax.plot(ticks, band[:, 0], color='tab:blue', lw=1.2, label='mean')
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel('tick', fontsize=8)
-        ax.tick_params(labelsize=7)
 
     for i in range(shown):
-        panel(flat[i], t, bands.loads[:, :, i], f'agent {i}: load x_{i}')
+        panel(flat[i], bands.record_ticks, bands.loads[:, :, i])
     ax = flat[shown]
-    panel(ax, np.arange(bands.err.shape[0]), bands.err, 'Err(t) (log scale)')
+    panel(ax, np.arange(bands.err.shape[0]), bands.err)
     ax.set_yscale('log' if bands.err.min() > 0 else 'symlog')
     ax.legend(fontsize=7)
-    for extra in flat[shown + 1:]:
-        extra.set_visible(False)
     more = f' (agents 0-{shown - 1} of {n})' if shown < n else ''
     fig.suptitle(f'{bands.scenario}, mode {bands.mode}: {bands.replicas} replicas, '
-                 f'seed {bands.seed}{more}', fontsize=10)
-    fig.savefig(path, dpi=110)
+                 f'seed {bands.seed}{more}', fontsize=10,
+                 y=1 - _SUPTITLE_Y / fig.get_size_inches()[1], va='top')
+    fig.savefig(path, dpi=110, pil_kwargs={'compress_level': 1})  # half zlib 6's time
     plt.close(fig)
+
+
+class _Plotter:
+    """bands.png by a forked helper: started before the run, it imports matplotlib and
+    builds the figure (``_bands_figure``) while the run goes on, and draws it while
+    sim.npz is written.
+
+    ``plot`` hands the bands over and returns; ``wait`` returns when bands.png is written
+    and raises the helper's exception if it failed. Without fork (or for ``n=None``: no
+    bands), ``plot`` draws in this process.
+    """
+
+    def __init__(self, n: int | None) -> None:
+        import multiprocessing as mp
+
+        self.proc: Any = None
+        self.conn: Any = None
+        if n is not None and 'fork' in mp.get_all_start_methods():
+            ctx = mp.get_context('fork')
+            self.conn, child = ctx.Pipe()
+            self.proc = ctx.Process(target=_plot_helper, args=(child, n), daemon=True,
+                                    name='lb-sim-plot')
+            self.proc.start()
+            child.close()
+
+    def plot(self, bands: SimBands, path: Path) -> None:
+        if self.proc is None:
+            plot_bands(bands, path)
+        else:
+            self.conn.send((bands, path))
+
+    def wait(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            error = self.conn.recv()
+        except EOFError:
+            self.proc.join(5.0)
+            raise RuntimeError('the plot helper died (exit code '
+                               f'{self.proc.exitcode})') from None
+        self.proc.join()
+        self.proc = None
+        if error is not None:
+            raise error
+
+    def close(self) -> None:
+        """Stop the helper if it is still there (an error before ``wait``)."""
+        if self.proc is not None:
+            self.proc.terminate()
+            self.proc.join()
+            self.proc = None
+
+
+def _plot_helper(conn: Any, n: int) -> None:
+    """The helper: build bands.png's figure, then draw the one job it is sent (or none)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    try:
+        figure: tuple[Any, list[Any], int] | None = _bands_figure(n)
+    except Exception:  # e.g. no matplotlib: the same error again with the data
+        figure = None
+    try:
+        bands, path = conn.recv()
+    except EOFError:
+        return
+    try:
+        _draw_bands(figure or _bands_figure(n), bands, path)
+    except Exception as err:  # handed to the parent, which raises it
+        conn.send(err)
+    else:
+        conn.send(None)
 
 
 @command('lb-sim')
@@ -163,6 +282,15 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario(args.config)
     if args.seed is not None:
         scenario = scenario.with_changes(seed=args.seed)
+    plotter = _Plotter(scenario.n if args.replicas > 1 else None)
+    try:
+        return _run(args, scenario, plotter)
+    finally:
+        plotter.close()
+
+
+def _run(args: argparse.Namespace, scenario: Scenario, plotter: _Plotter) -> int:
+    """Simulate, write sim.npz, summary.json (and bands.png), print the summary."""
     from lb_consensus.core.sim import simulate
 
     ticks = args.ticks or scenario.ticks
@@ -181,8 +309,9 @@ def main(argv: list[str] | None = None) -> int:
 
         result.bands = ensemble_bands(result)
         out.mkdir(parents=True, exist_ok=True)
-        plot_bands(result.bands, out / 'bands.png')
+        plotter.plot(result.bands, out / 'bands.png')
     result.save(out)
+    plotter.wait()
     summary = result.summary()
     if result.bands is not None:
         summary['bands']['plot'] = 'bands.png'

@@ -73,3 +73,35 @@ def test_a_bad_count_is_one_line_and_2(option, value, capsys, tmp_path):
     assert len(lines) == 1 and lines[0].startswith('lb-sim: ') and option in lines[0], err
     assert repr(value) in lines[0]
     assert not (tmp_path / 'sim.npz').exists()
+
+
+def _children():
+    import multiprocessing
+    return multiprocessing.active_children()  # also reaps the finished ones
+
+
+def test_the_plot_helper_draws_and_is_gone_after_the_run(capsys, tmp_path):
+    code, text, err = _cli([SIX, '--mode', 'paper', '--ticks', '30', '--replicas', '4',
+                            '--out', str(tmp_path), '--no-progress'], capsys)
+    assert code == 0, err
+    assert (tmp_path / 'bands.png').read_bytes()[:4] == b'\x89PNG'
+    assert _children() == []
+
+
+def test_a_plot_that_cannot_be_written_is_one_line_and_2(capsys, tmp_path):
+    (tmp_path / 'bands.png').mkdir()  # the helper's savefig fails: IsADirectoryError
+    code, out, err = _cli([SIX, '--mode', 'jobs', '--ticks', '20', '--replicas', '3',
+                           '--out', str(tmp_path), '--no-progress'], capsys)
+    assert code == 2 and out == ''
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('lb-sim: ') and 'bands.png' in lines[0]
+    assert _children() == []
+
+
+def test_an_error_after_the_helper_started_stops_it(capsys, tmp_path):
+    blocker = tmp_path / 'file'
+    blocker.write_text('not a directory')
+    code, out, err = _cli([SIX, '--mode', 'paper', '--ticks', '20', '--replicas', '3',
+                           '--out', str(blocker), '--no-progress'], capsys)
+    assert code == 2 and out == '' and err.startswith('lb-sim: ')
+    assert _children() == []
