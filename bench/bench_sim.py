@@ -9,7 +9,13 @@ processes, beside the one-loop-per-agent pure-Python reference (``sim.reference_
 ring_1024_initial (10^6 jobs) with and without redistribution, each case in a subprocess:
 wall seconds, peak RSS (VmHWM) and makespan; (c) the jobs-mode ensemble of six_node (200
 replicas, 400 ticks, the ensemble bands included): wall seconds and agent-ticks per second
-with two worker processes against one (the baseline, same run), median of 3 repeats.
+with two worker processes against one (the baseline, same run), median of 3 repeats;
+(d) ``fluid_command``: the ``lb-sim`` command as a user runs it, in a subprocess (ring_1024
+with its arrival stream, ``--mode paper --replicas 64 --ticks 600 --workers 2
+--record-every 10``: the averaged-model distance, the bands, sim.npz and bands.png):
+agent-ticks/s over the command's whole wall time, median of 3, and the ratio of case (a)'s
+2-worker kernel rate to it (target: within 1.5x), plus the ratio to kernel runs made just
+before each command run (the machine is shared: the pair is less exposed to drift).
 Prints the JSON and writes it to --out.
 """
 
@@ -27,6 +33,7 @@ import platform  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -45,6 +52,8 @@ ENSEMBLE_WALL_TARGET = 30.0  # seconds: six_node jobs, 200 replicas x 400 ticks,
 ENSEMBLE_BEFORE_S = 179.0  # the same case before the replica blocks (issue 14)
 JOBS_WALL_TARGET = 30.0  # seconds per case
 JOBS_RSS_TARGET = 2048.0  # MiB per case
+COMMAND_RATIO_TARGET = 1.5  # lb-sim's agent-ticks/s within 1.5x of the fluid kernel's
+COMMAND_BEFORE = 6.3e6  # agent-ticks/s of the fluid command before (issue 14)
 
 
 def _peak_rss_mib() -> float:
@@ -59,14 +68,18 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _kernel_scenario():
+    """ring_1024's network, noise and delays; initial queues instead of the 10^6-job
+    stream (drawing the stream is a fixed set-up cost of ~0.1 s, not a per-tick one)."""
+    base = load_scenario(REPO / 'config' / 'ring_1024.yaml')
+    q0 = np.random.default_rng(0).uniform(0.0, 2000.0, base.n)
+    return base.with_changes(arrivals=Arrivals(), agents=replace(
+        base.agents, initial_queue=tuple(float(v) for v in q0)))
+
+
 def fluid_bench(*, replicas: int, ticks: int, ref_ticks: int, repeats: int) -> dict:
     """Agent-ticks/s of the fluid mode (1 and 2 workers) and of the per-agent reference."""
-    base = load_scenario(REPO / 'config' / 'ring_1024.yaml')
-    # ring_1024's network, noise and delays; initial queues instead of the 10^6-job stream
-    # (drawing the stream is a fixed set-up cost of ~0.1 s, not a per-tick one)
-    q0 = np.random.default_rng(0).uniform(0.0, 2000.0, base.n)
-    s = base.with_changes(arrivals=Arrivals(), agents=replace(
-        base.agents, initial_queue=tuple(float(v) for v in q0)))
+    s = _kernel_scenario()
     work = s.n * replicas * ticks
     out: dict = {'scenario': 'ring_1024 network, mode paper, initial queues U[0, 2000], '
                  'no arrival stream', 'agents': s.n, 'replicas': replicas,
@@ -102,6 +115,67 @@ def fluid_bench(*, replicas: int, ticks: int, ref_ticks: int, repeats: int) -> d
     out['target_agent_ticks_per_s'] = FLUID_TARGET
     out['pass'] = best >= FLUID_TARGET
     return out
+
+
+def _lb_sim() -> list[str]:
+    """The lb-sim console script beside this Python (a venv's), else ``python -m``."""
+    script = Path(sys.executable).parent / 'lb-sim'
+    return [str(script)] if script.exists() else [sys.executable, '-m',
+                                                  'lb_consensus.cli.sim']
+
+
+def command_bench(*, replicas: int, ticks: int, repeats: int, kernel_rate: float) -> dict:
+    """(d) the lb-sim command on ring_1024 (fluid, its stream, the theory distance, bands,
+    files, the plot) in a subprocess running this checkout: wall, agent-ticks/s and the
+    ratio of the fluid kernel's 2-worker rate (``kernel_rate``, case (a)) to it.
+
+    Before each command run the kernel runs once more (case (a)'s settings, 2 workers, in
+    this process), so ``ratio_interleaved`` compares neighbours in time.
+    """
+    s = load_scenario(REPO / 'config' / 'ring_1024.yaml')
+    kernel_s = _kernel_scenario()
+    work = s.n * replicas * ticks
+    env = {**os.environ, 'PYTHONPATH': os.pathsep.join(
+        [str(REPO)] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p])}
+    walls, sim_walls, kernel_rates = [], [], []
+    options = ['--mode', 'paper', '--replicas', str(replicas), '--ticks', str(ticks),
+               '--workers', '2', '--record-every', '10']
+    shown = 'lb-sim config/ring_1024.yaml ' + ' '.join(options)
+    with tempfile.TemporaryDirectory(prefix='bench_sim_') as tmp:
+        args = _lb_sim() + [str(REPO / 'config' / 'ring_1024.yaml'), *options, '--out', tmp,
+                            '--json', '--no-progress']
+        for _ in range(repeats):
+            res = simulate(kernel_s, mode='paper', replicas=64, ticks=300, record_every=10,
+                           theory=False, workers=2)
+            kernel_rates.append(kernel_s.n * 64 * 300 / res.wall_s)
+            t0 = time.perf_counter()
+            proc = subprocess.run(args, capture_output=True, text=True, check=False,
+                                  cwd=REPO, env=env)
+            walls.append(time.perf_counter() - t0)
+            if proc.returncode != 0:
+                return {'command': shown, 'pass': False,
+                        'error': proc.stderr.strip().splitlines()[-1:]}
+            summary = json.loads(proc.stdout)
+            sim_walls.append(summary['wall_s'])
+        files = {p.name: p.stat().st_size for p in sorted(Path(tmp).iterdir())}
+    med = statistics.median(walls)
+    rate = work / med
+    interleaved = statistics.median(kernel_rates)
+    return {
+        'command': shown,
+        'agents': s.n, 'replicas': replicas, 'ticks': ticks, 'repeats': repeats,
+        'wall_s': [round(w, 3) for w in walls], 'median_wall_s': round(med, 3),
+        'simulate_wall_s': [round(w, 3) for w in sim_walls],
+        'outside_simulate_s': round(med - statistics.median(sim_walls), 3),
+        'agent_ticks_per_s': rate, 'files_bytes': files,
+        'kernel_agent_ticks_per_s': kernel_rate,
+        'ratio_kernel_to_command': kernel_rate / rate,
+        'kernel_interleaved_agent_ticks_per_s': interleaved,
+        'ratio_interleaved': interleaved / rate,
+        'before_agent_ticks_per_s': COMMAND_BEFORE,
+        'target_ratio': COMMAND_RATIO_TARGET,
+        'pass': kernel_rate / rate <= COMMAND_RATIO_TARGET,
+    }
 
 
 def jobs_case(name: str, redistribution: bool) -> dict:
@@ -201,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     fluid = fluid_bench(replicas=64, ticks=60 if args.quick else 300,
                         ref_ticks=1 if args.quick else 3, repeats=1 if args.quick else 3)
+    command = command_bench(replicas=64, ticks=60 if args.quick else 600,
+                            repeats=1 if args.quick else 3,
+                            kernel_rate=fluid['workers_2']['agent_ticks_per_s'])
     jobs = [] if args.quick else jobs_bench()
     ensemble = ensemble_bench(replicas=20 if args.quick else 200, ticks=400,
                               repeats=1 if args.quick else 3)
@@ -208,12 +285,14 @@ def main(argv: list[str] | None = None) -> int:
         'machine': {'cpus': os.cpu_count(), 'python': platform.python_version(),
                     'numpy': np.__version__, 'processor': platform.processor()},
         'fluid': fluid,
+        'fluid_command': command,
         'jobs': jobs,
         'jobs_ensemble': ensemble,
         'targets': {'fluid_agent_ticks_per_s': FLUID_TARGET,
+                    'fluid_command_within_1_5x_kernel': COMMAND_RATIO_TARGET,
                     'jobs_wall_s': JOBS_WALL_TARGET, 'jobs_peak_rss_mib': JOBS_RSS_TARGET,
                     'jobs_ensemble_wall_s': ENSEMBLE_WALL_TARGET},
-        'pass': bool(fluid['pass'] and all(c.get('pass') for c in jobs)
+        'pass': bool(fluid['pass'] and command['pass'] and all(c.get('pass') for c in jobs)
                      and ensemble['pass']),
         'bench_wall_s': round(time.perf_counter() - t0, 2),
     }
