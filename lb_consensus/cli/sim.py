@@ -17,8 +17,9 @@ mean and the 1-99 % and 5-95 % bands, and Err(t)). ``loads`` stays (K, R, n).
 depend on W).
 
 With bands, ``bands.png`` is drawn by a helper process forked at the start (``_Plotter``:
-it imports matplotlib while the run is set up and draws while sim.npz is written); where
-fork is missing, in this process after the run.
+it imports matplotlib and builds the figure while the run goes on, and draws while sim.npz
+is written; the bands are computed while the records are compressed); where fork is
+missing, in this process after the run.
 """
 
 from __future__ import annotations
@@ -208,9 +209,9 @@ class _Plotter:
     builds the figure (``_bands_figure``) while the run goes on, and draws it while
     sim.npz is written.
 
-    ``plot`` hands the bands over and returns; ``wait`` returns when bands.png is written
-    and raises the helper's exception if it failed. Without fork (or for ``n=None``: no
-    bands), ``plot`` draws in this process.
+    ``plot`` hands the bands over and returns (from any thread); ``wait`` returns when
+    bands.png is written and raises the helper's exception if it failed. Without fork (or
+    for ``n=None``: no helper) ``wait`` draws in this process.
     """
 
     def __init__(self, n: int | None) -> None:
@@ -218,6 +219,7 @@ class _Plotter:
 
         self.proc: Any = None
         self.conn: Any = None
+        self.job: tuple[SimBands, Path] | None = None  # to draw here, without a helper
         if n is not None and 'fork' in mp.get_all_start_methods():
             ctx = mp.get_context('fork')
             self.conn, child = ctx.Pipe()
@@ -228,12 +230,15 @@ class _Plotter:
 
     def plot(self, bands: SimBands, path: Path) -> None:
         if self.proc is None:
-            plot_bands(bands, path)
+            self.job = (bands, path)
         else:
             self.conn.send((bands, path))
 
     def wait(self) -> None:
         if self.proc is None:
+            if self.job is not None:
+                plot_bands(*self.job)
+                self.job = None
             return
         try:
             error = self.conn.recv()
@@ -307,10 +312,14 @@ def _run(args: argparse.Namespace, scenario: Scenario, plotter: _Plotter) -> int
     if args.replicas > 1:
         from lb_consensus.core.ensemble import ensemble_bands
 
-        result.bands = ensemble_bands(result)
-        out.mkdir(parents=True, exist_ok=True)
-        plotter.plot(result.bands, out / 'bands.png')
-    result.save(out)
+        def bands() -> SimBands:  # in save()'s thread, while it writes the records
+            found = ensemble_bands(result)
+            plotter.plot(found, out / 'bands.png')
+            return found
+
+        result.save(out, bands=bands)
+    else:
+        result.save(out)
     plotter.wait()
     summary = result.summary()
     if result.bands is not None:

@@ -673,9 +673,15 @@ class SimResult:
             out['bands'] = self.bands.summary()
         return out
 
-    def save(self, out_dir: str | Path) -> Path:
+    def save(self, out_dir: str | Path, *,
+             bands: Callable[[], SimBands] | None = None) -> Path:
         """Write ``sim.npz`` (record_ticks, loads, queues, metric_*, theory_*, band_*) and
-        ``summary.json``."""
+        ``summary.json``.
+
+        ``bands``: a function giving the run's bands (``ensemble.ensemble_bands``), run in
+        a thread while the other arrays are compressed (both mostly without the GIL); its
+        answer becomes ``self.bands`` and is written last, as ``self.bands`` would be.
+        """
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         # Any: numpy's stub checks **kwds against savez_compressed's allow_pickle: bool too
@@ -685,9 +691,19 @@ class SimResult:
         if self.theory is not None:
             arrays['theory_mse'] = self.theory['mse']
             arrays['theory_trajectory'] = self.theory['trajectory']
-        if self.bands is not None:
-            arrays.update(self.bands.arrays())
-        _savez(out / 'sim.npz', arrays)
+        if bands is None:
+            if self.bands is not None:
+                arrays.update(self.bands.arrays())
+            _savez(out / 'sim.npz', arrays)
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(1) as pool:
+                later = pool.submit(bands)
+                with _NpzWriter(out / 'sim.npz') as npz:
+                    npz.write(arrays)
+                    self.bands = later.result()
+                    npz.write(self.bands.arrays())
         (out / 'summary.json').write_text(json.dumps(self.summary(), indent=2) + '\n')
         return out
 
@@ -695,20 +711,37 @@ class SimResult:
 NPZ_LEVEL = 1  # zlib level of sim.npz: about 2x faster than numpy's (6), ~10 % larger
 
 
-def _savez(path: Path, arrays: dict[str, Any]) -> None:
-    """``np.savez_compressed`` at zlib level NPZ_LEVEL: the same members, read by np.load.
+class _NpzWriter:
+    """``np.savez_compressed`` at zlib level NPZ_LEVEL, member by member: the same
+    members, read by np.load.
 
     (lb-sim on ring_1024, 64 replicas, 600 ticks, --record-every 10: 40 MB of arrays,
     mostly the float32 loads and queues; level 6 wrote 14.6 MB in 1.0-1.1 s, level 1
     16.1 MB in 0.5 s.)
     """
-    import zipfile
 
-    with zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
-                         compresslevel=NPZ_LEVEL) as zf:
+    def __init__(self, path: Path) -> None:
+        import zipfile
+
+        self.zip = zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
+                                   compresslevel=NPZ_LEVEL)
+
+    def write(self, arrays: dict[str, Any]) -> None:
         for key, value in arrays.items():
-            with zf.open(f'{key}.npy', 'w', force_zip64=True) as f:  # as numpy's savez
+            with self.zip.open(f'{key}.npy', 'w', force_zip64=True) as f:  # as np.savez
                 np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+
+    def __enter__(self) -> _NpzWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.zip.close()
+
+
+def _savez(path: Path, arrays: dict[str, Any]) -> None:
+    """All of ``arrays`` in one npz file (``_NpzWriter``)."""
+    with _NpzWriter(path) as npz:
+        npz.write(arrays)
 
 
 # -- progress on stderr -------------------------------------------------------------------

@@ -233,16 +233,23 @@ def test_save_writes_npz_and_summary(tmp_path):
     assert data['metric_err'].shape == (21, 2)
 
 
-def test_sim_npz_holds_what_savez_compressed_would(tmp_path):
+@pytest.mark.parametrize('bands', [False, True])
+def test_sim_npz_holds_what_savez_compressed_would(bands, tmp_path):
     import zipfile
 
+    from lb_consensus.core.ensemble import ensemble_bands
+
     res = simulate(SIX, replicas=3, ticks=30, record_every=4)
-    out = res.save(tmp_path / 'run')
+    # with bands: computed in save()'s thread while the records are written
+    out = res.save(tmp_path / 'run', bands=(lambda: ensemble_bands(res)) if bands else None)
+    assert (res.bands is not None) == bands
     ref = tmp_path / 'ref.npz'
     arrays = {'record_ticks': res.record_ticks, 'loads': res.loads, 'queues': res.queues,
               'makespan': res.makespan, **{f'metric_{k}': v for k, v in res.metrics.items()},
-              'theory_mse': res.theory['mse'], 'theory_trajectory': res.theory['trajectory']}
+              'theory_mse': res.theory['mse'], 'theory_trajectory': res.theory['trajectory'],
+              **(ensemble_bands(res).arrays() if bands else {})}
     np.savez_compressed(ref, **arrays)
+    assert ('bands' in json.loads((out / 'summary.json').read_text())) == bands
     with np.load(out / 'sim.npz') as got, np.load(ref) as want:
         assert got.files == want.files
         for key in want.files:
