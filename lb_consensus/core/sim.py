@@ -684,26 +684,25 @@ class SimResult:
         """
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        # Any: numpy's stub checks **kwds against savez_compressed's allow_pickle: bool too
-        arrays: dict[str, Any] = {'record_ticks': self.record_ticks, 'loads': self.loads,
-                                  'queues': self.queues, 'makespan': self.makespan}
+        arrays: dict[str, np.ndarray] = {'record_ticks': self.record_ticks,
+                                         'loads': self.loads, 'queues': self.queues,
+                                         'makespan': self.makespan}
         arrays.update({f'metric_{k}': v for k, v in self.metrics.items()})
         if self.theory is not None:
             arrays['theory_mse'] = self.theory['mse']
             arrays['theory_trajectory'] = self.theory['trajectory']
-        if bands is None:
-            if self.bands is not None:
-                arrays.update(self.bands.arrays())
-            _savez(out / 'sim.npz', arrays)
-        else:
-            from concurrent.futures import ThreadPoolExecutor
+        with _NpzWriter(out / 'sim.npz') as npz:
+            if bands is None:
+                npz.write(arrays)
+            else:
+                from concurrent.futures import ThreadPoolExecutor
 
-            with ThreadPoolExecutor(1) as pool:
-                later = pool.submit(bands)
-                with _NpzWriter(out / 'sim.npz') as npz:
+                with ThreadPoolExecutor(1) as pool:
+                    later = pool.submit(bands)
                     npz.write(arrays)
                     self.bands = later.result()
-                    npz.write(self.bands.arrays())
+            if self.bands is not None:
+                npz.write(self.bands.arrays())
         (out / 'summary.json').write_text(json.dumps(self.summary(), indent=2) + '\n')
         return out
 
@@ -726,7 +725,7 @@ class _NpzWriter:
         self.zip = zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
                                    compresslevel=NPZ_LEVEL)
 
-    def write(self, arrays: dict[str, Any]) -> None:
+    def write(self, arrays: dict[str, np.ndarray]) -> None:
         for key, value in arrays.items():
             with self.zip.open(f'{key}.npy', 'w', force_zip64=True) as f:  # as np.savez
                 np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
@@ -736,12 +735,6 @@ class _NpzWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.zip.close()
-
-
-def _savez(path: Path, arrays: dict[str, Any]) -> None:
-    """All of ``arrays`` in one npz file (``_NpzWriter``)."""
-    with _NpzWriter(path) as npz:
-        npz.write(arrays)
 
 
 # -- progress on stderr -------------------------------------------------------------------
