@@ -673,23 +673,68 @@ class SimResult:
             out['bands'] = self.bands.summary()
         return out
 
-    def save(self, out_dir: str | Path) -> Path:
+    def save(self, out_dir: str | Path, *,
+             bands: Callable[[], SimBands] | None = None) -> Path:
         """Write ``sim.npz`` (record_ticks, loads, queues, metric_*, theory_*, band_*) and
-        ``summary.json``."""
+        ``summary.json``.
+
+        ``bands``: a function giving the run's bands (``ensemble.ensemble_bands``), run in
+        a thread while the other arrays are compressed (both mostly without the GIL); its
+        answer becomes ``self.bands`` and is written last, as ``self.bands`` would be.
+        """
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        # Any: numpy's stub checks **kwds against savez_compressed's allow_pickle: bool too
-        arrays: dict[str, Any] = {'record_ticks': self.record_ticks, 'loads': self.loads,
-                                  'queues': self.queues, 'makespan': self.makespan}
+        arrays: dict[str, np.ndarray] = {'record_ticks': self.record_ticks,
+                                         'loads': self.loads, 'queues': self.queues,
+                                         'makespan': self.makespan}
         arrays.update({f'metric_{k}': v for k, v in self.metrics.items()})
         if self.theory is not None:
             arrays['theory_mse'] = self.theory['mse']
             arrays['theory_trajectory'] = self.theory['trajectory']
-        if self.bands is not None:
-            arrays.update(self.bands.arrays())
-        np.savez_compressed(out / 'sim.npz', **arrays)
+        with _NpzWriter(out / 'sim.npz') as npz:
+            if bands is None:
+                npz.write(arrays)
+            else:
+                from concurrent.futures import ThreadPoolExecutor
+
+                with ThreadPoolExecutor(1) as pool:
+                    later = pool.submit(bands)
+                    npz.write(arrays)
+                    self.bands = later.result()
+            if self.bands is not None:
+                npz.write(self.bands.arrays())
         (out / 'summary.json').write_text(json.dumps(self.summary(), indent=2) + '\n')
         return out
+
+
+NPZ_LEVEL = 1  # zlib level of sim.npz: about 2x faster than numpy's (6), ~10 % larger
+
+
+class _NpzWriter:
+    """``np.savez_compressed`` at zlib level NPZ_LEVEL, member by member: the same
+    members, read by np.load.
+
+    (lb-sim on ring_1024, 64 replicas, 600 ticks, --record-every 10: 40 MB of arrays,
+    mostly the float32 loads and queues; level 6 wrote 14.6 MB in 1.0-1.1 s, level 1
+    16.1 MB in 0.5 s.)
+    """
+
+    def __init__(self, path: Path) -> None:
+        import zipfile
+
+        self.zip = zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
+                                   compresslevel=NPZ_LEVEL)
+
+    def write(self, arrays: dict[str, np.ndarray]) -> None:
+        for key, value in arrays.items():
+            with self.zip.open(f'{key}.npy', 'w', force_zip64=True) as f:  # as np.savez
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+
+    def __enter__(self) -> _NpzWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.zip.close()
 
 
 # -- progress on stderr -------------------------------------------------------------------
