@@ -15,6 +15,7 @@ export ROS_PYTHON_CHECK_FIELDS ?= 1
 PYTEST_ARGS ?=
 
 MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/msg/*.msg) \
+	$(wildcard msg_defs/srv/*.srv) $(wildcard msg_defs/action/*.action) \
 	scripts/build_msgs.py
 PKG_SOURCES := setup.py setup.cfg package.xml
 

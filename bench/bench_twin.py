@@ -61,11 +61,9 @@ def _run(cmd: list[str], log: Path, env: dict[str, str]) -> int:
 
 
 def _late_phases(case_dir: Path) -> list[int]:
-    out = []
-    for summary in sorted(case_dir.glob('replica_*.logs/summaries.json')):
-        rows = json.loads(summary.read_text())
-        out.append(sum(int(r.get('late_phases', 0)) for r in rows if 'agent' in r))
-    return out
+    """Late phases per replica, from the ensemble.json that lb-launch --replicas wrote."""
+    runs = json.loads((case_dir / 'ensemble.json').read_text())['runs']
+    return [int(r['late_phases']) for r in runs if r.get('late_phases') is not None]
 
 
 def _case(name: str, replicas: int, base: Path, env: dict[str, str]) -> dict[str, Any]:

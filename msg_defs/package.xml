@@ -3,7 +3,7 @@
 <package format="3">
   <name>lb_consensus_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of lb_consensus: agent loads, job transfers and acknowledgements, topology updates, job arrivals and completions.</description>
+  <description>Messages of lb_consensus: agent loads, job transfers and acknowledgements, topology updates, job arrivals and completions; real jobs: submission, execution (ExecuteJob action) and results.</description>
   <maintainer email="lb-consensus@example.org">lb_consensus developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -12,6 +12,7 @@
 
   <depend>builtin_interfaces</depend>
   <depend>std_msgs</depend>
+  <depend>action_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

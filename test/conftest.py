@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 from pathlib import Path
+import subprocess
 import sys
 import time
 
@@ -62,3 +64,15 @@ def spin_until(executor, predicate, timeout: float, step: float = 0.02) -> bool:
             return True
         executor.spin_once(timeout_sec=step)
     return predicate()
+
+
+@contextlib.contextmanager
+def reaped(proc: subprocess.Popen):
+    """``with reaped(Popen(...)) as proc``: a process still running when the block ends
+    (a failed assertion, a timeout) is killed and its pipes drained."""
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()

@@ -81,7 +81,13 @@ def test_interface_package_is_a_rosidl_interface_package():
     listed = set(re.findall(r'"msg/(\w+)\.msg"', cmake))
     on_disk = {p.stem for p in (REPO / 'msg_defs' / 'msg').glob('*.msg')}
     assert listed == on_disk, 'CMakeLists.txt and msg/ disagree'
-    assert {'LoadStamped', 'JobTransfer', 'TransferAck', 'TopologyUpdate', 'JobArrivals'} <= listed
+    assert {'LoadStamped', 'JobTransfer', 'TransferAck', 'TopologyUpdate', 'JobArrivals',
+            'JobResult'} <= listed
+    for kind in ('srv', 'action'):
+        listed = set(re.findall(rf'"{kind}/(\w+)\.{kind}"', cmake))
+        on_disk = {p.stem for p in (REPO / 'msg_defs' / kind).glob(f'*.{kind}')}
+        assert listed == on_disk, f'CMakeLists.txt and {kind}/ disagree'
+    assert 'action_msgs' in {d.name for d in pkg.build_depends + pkg.exec_depends}
 
 
 def test_setup_cfg_installs_scripts_where_ros2_run_looks():

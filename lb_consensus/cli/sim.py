@@ -2,7 +2,7 @@
 
     lb-sim CONFIG [--mode paper|jobs] [--replicas R] [--ticks T] [--no-redistribution]
            [--out DIR] [--json] [--seed S] [--record-every K] [--workers W]
-           [--progress | --no-progress]
+           [--progress | --no-progress] [--no-plot]
 
 Prints a short summary (the summary JSON with ``--json``) on stdout and a progress bar on
 stderr for long runs. Bad input is one line ``lb-sim: <message>`` on stderr, exit 2.
@@ -19,7 +19,9 @@ depend on W).
 With bands, ``bands.png`` is drawn by a helper process forked at the start (``_Plotter``:
 it imports matplotlib and builds the figure while the run goes on, and draws while sim.npz
 is written; the bands are computed while the records are compressed); where fork is
-missing, in this process after the run.
+missing, in this process after the run. ``--no-plot`` skips bands.png (the bands stay in
+sim.npz and summary.json): matplotlib is about a third of the command's CPU time on a large
+fluid run.
 """
 
 from __future__ import annotations
@@ -86,6 +88,8 @@ def _parser() -> Parser:
     p.add_argument('--workers', type=_positive, default=1,
                    help='processes over the replica blocks (both modes; the numbers do not '
                    'depend on it)')
+    p.add_argument('--no-plot', action='store_true',
+                   help='do not draw bands.png (the bands stay in sim.npz and summary.json)')
     bar = p.add_mutually_exclusive_group()
     bar.add_argument('--progress', dest='progress', action='store_true', default=None,
                      help='always show the progress bar on stderr')
@@ -107,8 +111,9 @@ def _text(summary: Mapping[str, Any], out: Path) -> str:
     ]
     if 'bands' in summary:
         b = summary['bands']
-        lines.append(f"ensemble bands over {summary['replicas']} replicas in {out}/sim.npz "
-                     f"and {out}/bands.png; Err^2 floor (last {b['floor_ticks']} ticks) "
+        where = f'{out}/sim.npz' + (f" and {out}/{b['plot']}" if 'plot' in b else '')
+        lines.append(f"ensemble bands over {summary['replicas']} replicas in {where}; "
+                     f"Err^2 floor (last {b['floor_ticks']} ticks) "
                      f"{b['floor']:.4g} (5-95 %: {b['floor_q05']:.4g} .. "
                      f"{b['floor_q95']:.4g})")
     if 'theory' in summary:
@@ -287,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario(args.config)
     if args.seed is not None:
         scenario = scenario.with_changes(seed=args.seed)
-    plotter = _Plotter(scenario.n if args.replicas > 1 else None)
+    plotter = _Plotter(scenario.n if args.replicas > 1 and not args.no_plot else None)
     try:
         return _run(args, scenario, plotter)
     finally:
@@ -314,7 +319,8 @@ def _run(args: argparse.Namespace, scenario: Scenario, plotter: _Plotter) -> int
 
         def bands() -> SimBands:  # in save()'s thread, while it writes the records
             found = ensemble_bands(result)
-            plotter.plot(found, out / 'bands.png')
+            if not args.no_plot:
+                plotter.plot(found, out / 'bands.png')
             return found
 
         result.save(out, bands=bands)
@@ -322,7 +328,7 @@ def _run(args: argparse.Namespace, scenario: Scenario, plotter: _Plotter) -> int
         result.save(out)
     plotter.wait()
     summary = result.summary()
-    if result.bands is not None:
+    if result.bands is not None and not args.no_plot:
         summary['bands']['plot'] = 'bands.png'
         (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
     if args.json:

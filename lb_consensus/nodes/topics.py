@@ -6,7 +6,7 @@ __all__ = [
     'ARRIVAL_ACK_TOPIC', 'CONTROL_TOPIC', 'DIAGNOSTICS_TOPIC', 'PARAMETERS_TOPIC', 'PREFIX',
     'TOPOLOGY_TOPIC', 'TUNING_TOPIC',
     'load_topic', 'transfer_topic', 'transfer_ack_topic', 'request_topic', 'arrivals_topic',
-    'completed_topic', 'delay_topic',
+    'completed_topic', 'delay_topic', 'RESULTS_TOPIC', 'submit_service', 'execute_action',
 ]
 
 PREFIX = 'lb/'  # every topic of an lb_consensus system starts with it (the recorder's filter)
@@ -15,6 +15,7 @@ CONTROL_TOPIC = 'lb/control'
 ARRIVAL_ACK_TOPIC = 'lb/arrival_ack'
 TUNING_TOPIC = 'lb/tuning'  # RunTuning: run-wide changes from a named tick (run_coordinator)
 PARAMETERS_TOPIC = 'lb/parameters'  # NodeParameters: the parameters in effect, per process
+RESULTS_TOPIC = 'lb/results'  # JobResult: one per real job that ended (every agent publishes)
 # diagnostic_msgs/DiagnosticArray, one status per agent at 1 Hz: the absolute topic every
 # ROS 2 diagnostics tool reads (the run's namespace is in each status' name)
 DIAGNOSTICS_TOPIC = '/diagnostics'
@@ -53,3 +54,13 @@ def completed_topic(agent_id: int) -> str:
 def delay_topic(agent_id: int) -> str:
     """Topic on which agent ``agent_id`` reports the delays it observed on its links."""
     return f'lb/agent_{agent_id}/delay'
+
+
+def submit_service(agent_id: int) -> str:
+    """Service (SubmitJobs) on which agent ``agent_id`` accepts real jobs from clients."""
+    return f'lb/agent_{agent_id}/submit'
+
+
+def execute_action(agent_id: int) -> str:
+    """Action (ExecuteJob) that agent ``agent_id``'s worker serves and the agent calls."""
+    return f'lb/agent_{agent_id}/execute'

@@ -16,7 +16,7 @@ import time
 import pytest
 import yaml
 
-from conftest import REPO, VENV_BIN
+from conftest import reaped, REPO, VENV_BIN
 from lb_consensus.cli import launch, replicas
 
 SIX = str(REPO / 'config' / 'six_node.yaml')
@@ -189,11 +189,11 @@ def _processes_naming(text: str) -> list[int]:
 @pytest.mark.timeout(300)
 def test_sigterm_stops_every_running_replica(ros_env, tmp_path):
     out = tmp_path / 'ens'
-    proc = subprocess.Popen([sys.executable, '-m', 'lb_consensus.cli.launch', SIX, '--mode',
-                             'jobs', '--replicas', '3', '--parallel', '2', '--duration', '120',
-                             '--bag', str(out)], env=ros_env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    try:
+    with reaped(subprocess.Popen(
+            [sys.executable, '-m', 'lb_consensus.cli.launch', SIX, '--mode', 'jobs',
+             '--replicas', '3', '--parallel', '2', '--duration', '120', '--bag', str(out)],
+            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True)) as proc:
         # until both replicas tick (each one's own progress: its lb-launch.log)
         deadline = time.monotonic() + 200
         logs = [out / f'replica_00{k}.logs' / 'lb-launch.log' for k in (0, 1)]
@@ -202,10 +202,6 @@ def test_sigterm_stops_every_running_replica(ros_env, tmp_path):
             time.sleep(0.2)
         proc.send_signal(signal.SIGTERM)
         text, _ = proc.communicate(timeout=150)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
     assert proc.returncode == 130, text[-3000:]
     runs = _ensemble(out)['runs']
     assert [r['exit_code'] for r in runs] == [130, 130, None], runs

@@ -63,6 +63,18 @@ def test_the_text_summary_names_the_bands(capsys, tmp_path):
     assert 'ensemble bands over 3 replicas' in text and 'bands.png' in text
 
 
+def test_no_plot_keeps_the_bands_without_bands_png(capsys, tmp_path):
+    code, text, err = _cli([SIX, '--mode', 'jobs', '--ticks', '20', '--replicas', '3',
+                            '--out', str(tmp_path), '--no-progress', '--no-plot'], capsys)
+    assert code == 0, err
+    assert 'ensemble bands over 3 replicas' in text and 'bands.png' not in text
+    assert not (tmp_path / 'bands.png').exists()
+    summary = json.loads((tmp_path / 'summary.json').read_text())
+    assert 'plot' not in summary['bands'] and summary['replicas'] == 3
+    with np.load(tmp_path / 'sim.npz') as z:
+        assert z['band_loads'].shape[1] == 5
+
+
 @pytest.mark.parametrize('option, value', [('--workers', '0'), ('--replicas', '0'),
                                            ('--workers', 'two'), ('--replicas', '-3')])
 def test_a_bad_count_is_one_line_and_2(option, value, capsys, tmp_path):

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from conftest import REPO, VENV_BIN
+from conftest import reaped, REPO, VENV_BIN
 
 pytestmark = pytest.mark.ros
 
@@ -70,12 +70,11 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
     bag = tmp_path / 'bag'
     ticks, kill_at = 120, 30
     journal = tmp_path / 'bag.logs' / 'journal' / 'agent_2.sqlite'
-    launch = subprocess.Popen([str(VENV_BIN / 'lb-launch'),
-                               str(REPO / 'config' / 'six_node_arrivals.yaml'), '--mode', 'jobs',
-                               '--duration', str(ticks / 10), '--tick-period', '0.1',
-                               '--restart', '--bag', str(bag)], env=ros_env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
+    with reaped(subprocess.Popen(
+            [str(VENV_BIN / 'lb-launch'), str(REPO / 'config' / 'six_node_arrivals.yaml'),
+             '--mode', 'jobs', '--duration', str(ticks / 10), '--tick-period', '0.1',
+             '--restart', '--bag', str(bag)], env=ros_env, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)) as launch:
         # kill it mid-run: once its journal holds tick kill_at (discovery takes what it takes)
         deadline, tick = time.monotonic() + 120, None
         while time.monotonic() < deadline and launch.poll() is None:
@@ -89,10 +88,6 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
         assert tick < ticks - 40, f'agent 2 was at tick {tick} already: not mid-run'
         os.kill(victim, signal.SIGKILL)
         out, _ = launch.communicate(timeout=120)
-    finally:
-        if launch.poll() is None:
-            launch.kill()
-            launch.communicate()
     assert launch.returncode == 0, out[-3000:]
     assert 'agent_2 exited with code -9; restarting it from its journal' in out
     ana = subprocess.run([str(VENV_BIN / 'python'), '-m', 'lb_consensus.cli.analyze', str(bag),
