@@ -31,6 +31,7 @@ queue, in one pending transfer, or completed.
 
 from __future__ import annotations
 
+import base64
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
@@ -40,20 +41,46 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from lb_consensus.core import protocol
+from lb_consensus.core.realjobs import check_submission, job_id, Limits
 from lb_consensus.core.scenario import (Mode, NoiseKind, Scenario, ScenarioError, StepKind,
                                         WeightRule)
 
-__all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'OutTransfer',
-           'TickActions', 'MeasurementRefused', 'Tuning']
+__all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'EndedJob',
+           'OutTransfer', 'TickActions', 'MeasurementRefused', 'Tuning', 'job_data',
+           'job_from_data']
 
 
 class JobRecord(NamedTuple):
-    """A job as it travels: id, complexity (work units), arrival stamp (ns), arrival tick."""
+    """A job as it travels: id, complexity (work units), arrival stamp (ns), arrival tick;
+    a real job (``core.realjobs``) also its client's key, the executions started so far and
+    its payload."""
 
     id: int
     complexity: float
     arrival_ns: int
     arrival_tick: int
+    key: str = ''
+    attempts: int = 0
+    payload: bytes = b''
+
+
+def job_data(job: JobRecord) -> list[Any]:
+    """A job as JSON-able data (the journal): four numbers, and for a real job its key,
+    attempts and payload (base64)."""
+    if not job.key:
+        return [job.id, job.complexity, job.arrival_ns, job.arrival_tick]
+    return [job.id, job.complexity, job.arrival_ns, job.arrival_tick, job.key, job.attempts,
+            base64.b64encode(job.payload).decode('ascii')]
+
+
+def job_from_data(data: Sequence[Any]) -> JobRecord:
+    """``job_data``'s inverse."""
+    if len(data) == 4:
+        i, c, ns, t = data
+        return JobRecord(int(i), float(c), int(ns), int(t))
+    i, c, ns, t, key, attempts, payload = data
+    return JobRecord(int(i), float(c), int(ns), int(t), str(key), int(attempts),
+                     base64.b64decode(payload))
 
 
 class MeasurementRefused(ValueError):
@@ -90,8 +117,23 @@ class AgentQueue:
             self._jobs.append(job)
             self.work += job.complexity
 
-    def serve(self, capacity: float) -> tuple[list[int], float]:
-        """Serve ``capacity`` work units from the head; return (completed ids, work served)."""
+    def pop_head(self, count: int) -> list[JobRecord]:
+        """Remove up to ``count`` jobs from the head (FIFO): the jobs a worker runs next."""
+        out: list[JobRecord] = []
+        while self._jobs and len(out) < count:
+            job = self._jobs.popleft()
+            self._moved_tick.pop(job.id, None)
+            out.append(job)
+            self.work -= self.head_remaining
+            self.head_remaining = self._jobs[0].complexity if self._jobs else 0.0
+        if not self._jobs:
+            self.work = 0.0
+        return out
+
+    def serve(self, capacity: float,
+              records: list[JobRecord] | None = None) -> tuple[list[int], float]:
+        """Serve ``capacity`` work units from the head; return (completed ids, work served).
+        ``records`` collects the completed jobs' records."""
         done: list[int] = []
         served = 0.0
         while self._jobs and capacity > 0.0:
@@ -101,6 +143,8 @@ class AgentQueue:
                 job = self._jobs.popleft()
                 self._moved_tick.pop(job.id, None)
                 done.append(job.id)
+                if records is not None:
+                    records.append(job)
                 self.head_remaining = self._jobs[0].complexity if self._jobs else 0.0
             else:
                 self.head_remaining -= capacity
@@ -134,14 +178,14 @@ class AgentQueue:
 
     def snapshot(self) -> dict[str, Any]:
         """The queue as plain data (jobs head first, the head's remaining work)."""
-        return {'jobs': [list(j) for j in self._jobs], 'head_remaining': self.head_remaining,
-                'work': self.work, 'moved': [[k, v] for k, v in self._moved_tick.items()]}
+        return {'jobs': [job_data(j) for j in self._jobs],
+                'head_remaining': self.head_remaining, 'work': self.work,
+                'moved': [[k, v] for k, v in self._moved_tick.items()]}
 
     @classmethod
     def from_snapshot(cls, snap: dict[str, Any]) -> AgentQueue:
         q = cls()
-        q._jobs = deque(JobRecord(int(i), float(c), int(ns), int(t))
-                        for i, c, ns, t in snap['jobs'])
+        q._jobs = deque(job_from_data(j) for j in snap['jobs'])
         q.head_remaining = float(snap['head_remaining'])
         q.work = float(snap['work'])
         q._moved_tick = {int(k): int(v) for k, v in snap['moved']}
@@ -181,6 +225,10 @@ class AgentConfig:
     # every agent's productivity, from the scenario (empty: unknown, not checked): a
     # neighbour's LoadStamped must claim its own, and a pull is capped with the requester's
     productivities: tuple[float, ...] = ()
+    # who serves the queue: 'simulated' (p_i work units per tick, the paper's service) or
+    # 'action' (a worker node: ``dispatch`` / ``on_outcome``, see core.realjobs)
+    executor: str = 'simulated'
+    max_attempts: int = 3  # executions of a real job before it fails (a lost worker)
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: Mode | None = None,
@@ -274,6 +322,28 @@ class Tuning(NamedTuple):
     fault_duplicate: float | None = None
 
 
+class EndedJob(NamedTuple):
+    """A real job that ended, with what its worker reported (status: realjobs.STATUSES)."""
+
+    job: JobRecord
+    status: int
+    reason: str = ''
+    worker: str = ''
+    exit_code: int = -1
+    started_ns: int = 0
+    finished_ns: int = 0
+    output_bytes: int = 0
+
+    def data(self) -> list[Any]:
+        return [job_data(self.job), *self[1:]]
+
+    @classmethod
+    def from_data(cls, data: Sequence[Any]) -> EndedJob:
+        job, status, reason, worker, code, started, finished, size = data
+        return cls(job_from_data(job), int(status), str(reason), str(worker), int(code),
+                   int(started), int(finished), int(size))
+
+
 @dataclass
 class TickActions:
     """What the node publishes after ``compute``."""
@@ -283,6 +353,7 @@ class TickActions:
     pushes: list[tuple[int, float]] = field(default_factory=list)  # (receiver, work)
     delays: dict[int, int] = field(default_factory=dict)  # neighbour -> ticks
     completed: list[int] = field(default_factory=list)
+    results: list[EndedJob] = field(default_factory=list)  # the real jobs among them
     control: float = 0.0  # work units this tick's step asked for (sum of flows / p_i u_i)
     step_size: float = 0.0
 
@@ -322,7 +393,8 @@ class AgentCore:
             'jobs_arrived', 'jobs_completed', 'jobs_sent', 'jobs_received', 'transfers_sent',
             'transfers_retried', 'transfers_refused', 'duplicates', 'requests_served',
             'measurements_used', 'measurements_refused', 'measurements_stale',
-            'topology_missing', 'work_clipped', 'requests_capped'), 0)
+            'topology_missing', 'work_clipped', 'requests_capped', 'jobs_submitted',
+            'submissions_refused', 'jobs_dispatched', 'jobs_requeued', 'jobs_failed'), 0)
         self._own_recent: deque[float] = deque(maxlen=cfg.max_delay + 2)
         self.work = dict.fromkeys(('arrived', 'completed', 'sent', 'received'), 0.0)
         self._tunings: dict[int, Tuning] = {}  # sequence -> a change not yet applied
@@ -336,6 +408,14 @@ class AgentCore:
         # takes, as in the simulator (every transfer of a tick takes from the queues as
         # they were before the tick's transfers), instead of blocking its tail
         self._inbox: list[JobRecord] = []
+        # real jobs (core.realjobs): keys accepted here, the next sequence number, the jobs
+        # on the worker (id -> (job, tick dispatched)) and those ended since the last finish
+        self._keys: set[str] = set()
+        self._next_seq = 0
+        self._running: dict[int, tuple[JobRecord, int]] = {}
+        self._ended: list[EndedJob] = []
+        self._tick_now = 0
+        self.stopping = False  # a planned shutdown: submissions are refused
 
     # -- durability: everything a restarted agent needs, as plain data ----------------------
 
@@ -345,7 +425,7 @@ class AgentCore:
         return {
             'version': 1, 'agent_id': self.id, 'mode': self.cfg.mode,
             'queue': self.queue.snapshot(), 'fluid_q': self.fluid_q,
-            'pending': [[tid, p.receiver, [list(j) for j in p.jobs], p.tick, p.attempt,
+            'pending': [[tid, p.receiver, [job_data(j) for j in p.jobs], p.tick, p.attempt,
                          p.last_sent] for tid, p in self._pending.items()],
             'next_tid': self._next_tid,
             'applied': [[snd, floor, sorted(ids)] for snd, (floor, ids) in
@@ -356,6 +436,9 @@ class AgentCore:
                        'step_kind': self.cfg.step_kind, 'alpha': self.cfg.alpha,
                        'redistribution': self.cfg.redistribution, 'faults': dict(self.faults),
                        'waiting': [list(x) for x in self._tunings.values()]},
+            'real': {'keys': sorted(self._keys), 'next_seq': self._next_seq,
+                     'running': [[job_data(j), t] for j, t in self._running.values()],
+                     'ended': [e.data() for e in self._ended]},
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
@@ -366,9 +449,7 @@ class AgentCore:
                              f'{self.cfg.mode!r}')
         self.queue = AgentQueue.from_snapshot(snap['queue'])
         self.fluid_q = float(snap['fluid_q'])
-        self._pending = {int(tid): _Pending(int(rcv), [JobRecord(int(i), float(c), int(ns),
-                                                                 int(t))
-                                                       for i, c, ns, t in jobs],
+        self._pending = {int(tid): _Pending(int(rcv), [job_from_data(j) for j in jobs],
                                             int(tick), int(att), int(last))
                          for tid, rcv, jobs, tick, att, last in snap['pending']}
         self._next_tid = int(snap['next_tid'])
@@ -386,6 +467,15 @@ class AgentCore:
             self.tunings_late = [int(k) for k in tuned['late']]
             self.faults.update(tuned['faults'])
             self._tunings = {int(x[0]): Tuning(*x) for x in tuned['waiting']}
+        real = snap.get('real')  # a journal written before real jobs has none
+        if real:
+            self._keys = set(real['keys'])
+            self._next_seq = int(real['next_seq'])
+            self._ended = [EndedJob.from_data(e) for e in real['ended']]
+            # the jobs that were on the worker run again (at least once): back in the queue
+            self._running = {}
+            for data, _ in real['running']:
+                self._requeue(job_from_data(data), self._finished)
 
     # -- what the agent holds ---------------------------------------------------------------
 
@@ -398,7 +488,18 @@ class AgentCore:
     def queue_length(self) -> float:
         if self.cfg.mode != 'jobs':
             return self.fluid_q
-        return self.queue.work + sum(j.complexity for j in self._inbox)
+        return self.queue.work + sum(j.complexity for j in self._inbox) + self.running_work
+
+    @property
+    def running_work(self) -> float:
+        """The work left of the jobs on the worker, estimated at p_i per tick since their
+        dispatch (what the simulated service would have left)."""
+        return float(sum(max(j.complexity - (self._tick_now - t) * self.p, 0.0)
+                         for j, t in self._running.values()))
+
+    @property
+    def running_ids(self) -> list[int]:
+        return list(self._running)
 
     @property
     def pending_work(self) -> float:
@@ -536,10 +637,79 @@ class AgentCore:
         self.work['arrived'] += sum(j.complexity for j in jobs)
         return True
 
+    # -- real jobs (core.realjobs) ----------------------------------------------------------
+
+    def submit(self, jobs: Sequence[tuple[str, float | None, bytes]], *, limits: Limits,
+               default_cost: float, tick: int,
+               now_ns: int) -> tuple[list[tuple[bool, int, str]], list[JobRecord]]:
+        """A client's batch of (key, cost or None, payload): per job (accepted, id, reason)
+        and the accepted jobs, queued at the tail."""
+        answers: list[tuple[bool, int, str]] = []
+        accepted: list[JobRecord] = []
+        waiting = len(self.queue) + len(self._inbox)
+        work = self.queue.work + sum(j.complexity for j in self._inbox)
+        for key, cost, payload in jobs:
+            c = default_cost if cost is None else cost
+            reason = ('this agent runs the fluid (paper) mode' if self.cfg.mode != 'jobs' else
+                      check_submission(key, c, len(payload), limits=limits,
+                                       queued_jobs=waiting + len(accepted),
+                                       queued_work=work, seen=key in self._keys,
+                                       stopping=self.stopping))
+            if reason:
+                answers.append((False, 0, reason))
+                self.counters['submissions_refused'] += 1
+                continue
+            job = JobRecord(job_id(self.id, self._next_seq), float(c), now_ns, tick, key, 0,
+                            bytes(payload))
+            self._next_seq += 1
+            self._keys.add(key)
+            accepted.append(job)
+            work += job.complexity
+            answers.append((True, job.id, ''))
+        self.queue.add(accepted)
+        self.counters['jobs_submitted'] += len(accepted)
+        self.counters['jobs_arrived'] += len(accepted)
+        self.work['arrived'] += sum(j.complexity for j in accepted)
+        return answers, accepted
+
+    def dispatch(self, count: int) -> list[JobRecord]:
+        """Up to ``count`` waiting jobs from the head for the worker (an execution each)."""
+        if count <= 0 or self.cfg.executor != 'action':
+            return []
+        jobs = [j._replace(attempts=j.attempts + 1) for j in self.queue.pop_head(count)]
+        for j in jobs:
+            self._running[j.id] = (j, self._tick_now)
+        self.counters['jobs_dispatched'] += len(jobs)
+        return jobs
+
+    def on_outcome(self, job: int, ended: EndedJob | None) -> str:
+        """The worker's outcome of a running job ('ended'), or None for a lost execution
+        (the worker died or refused the goal): the job waits again ('requeued') or, after
+        ``max_attempts`` executions, fails ('ended'). 'unknown' for a job not running here."""
+        entry = self._running.pop(job, None)
+        if entry is None:
+            return 'unknown'
+        record = entry[0]
+        if ended is not None:
+            self._ended.append(ended._replace(job=record))
+            return 'ended'
+        return self._requeue(record, self._tick_now)
+
+    def _requeue(self, job: JobRecord, tick: int) -> str:
+        if job.attempts >= self.cfg.max_attempts:
+            self._ended.append(EndedJob(job, 1, f'worker lost {job.attempts} times (at most '
+                                        f'{self.cfg.max_attempts} executions)'))
+            self.counters['jobs_failed'] += 1
+            return 'ended'
+        self.queue.put_back([job], tick)
+        self.counters['jobs_requeued'] += 1
+        return 'requeued'
+
     # -- the tick ---------------------------------------------------------------------------
 
     def publish_state(self, t: int) -> float:
         """Phase 1: the queue this agent reports for tick t (also its own measurement)."""
+        self._tick_now = t
         self._own_snapshot = self.queue_length
         self._own_recent.append(self._own_snapshot)
         return self._own_snapshot
@@ -716,9 +886,18 @@ class AgentCore:
         return again
 
     def _serve(self, out: TickActions) -> None:
-        if self.cfg.mode == 'jobs':
-            done, served = self.queue.serve(self.p)
+        if self.cfg.mode == 'jobs' and self.cfg.executor == 'action':
+            ended, self._ended = self._ended, []  # served by the worker, as results came
+            out.completed = [e.job.id for e in ended]
+            out.results = ended
+            self.counters['jobs_completed'] += len(ended)
+            self.work['completed'] += sum(e.job.complexity for e in ended)
+        elif self.cfg.mode == 'jobs':
+            records: list[JobRecord] = []
+            done, served = self.queue.serve(self.p, records)
             out.completed = done
+            out.results = [EndedJob(j, 0, worker='simulated', exit_code=0) for j in records
+                           if j.key]
             self.counters['jobs_completed'] += len(done)
             self.work['completed'] += served
         else:
