@@ -46,8 +46,8 @@ from rclpy.parameter import Parameter
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.core import workload
-from lb_consensus.core.agent_core import AgentConfig, AgentCore, JobRecord, MeasurementRefused, \
-    TickActions, Tuning
+from lb_consensus.core.agent_core import AgentConfig, AgentCore, EndedJob, JobRecord, \
+    MeasurementRefused, TickActions, Tuning
 from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
     ParameterRecord, RunClock, run_node, stamp_to_ns
@@ -63,6 +63,9 @@ __all__ = ['LoadAgent', 'ParameterError', 'main', 'jobs_from_msg', 'jobs_to_msg'
 
 def jobs_to_msg(jobs) -> list[Job]:
     return [Job(id=j.id, complexity=j.complexity, arrival_stamp=ns_to_stamp(j.arrival_ns),
+                arrival_tick=max(j.arrival_tick, 0), key=j.key, attempts=j.attempts,
+                payload=j.payload) if j.key else
+            Job(id=j.id, complexity=j.complexity, arrival_stamp=ns_to_stamp(j.arrival_ns),
                 arrival_tick=max(j.arrival_tick, 0)) for j in jobs]
 
 
@@ -80,6 +83,9 @@ def _warm_up() -> None:
 
 def jobs_from_msg(jobs: list[Job]) -> list[JobRecord]:
     return [JobRecord(int(j.id), float(j.complexity), stamp_to_ns(j.arrival_stamp),
+                      int(j.arrival_tick), str(j.key), int(j.attempts), bytes(j.payload))
+            if j.key else
+            JobRecord(int(j.id), float(j.complexity), stamp_to_ns(j.arrival_stamp),
                       int(j.arrival_tick)) for j in jobs]
 
 
@@ -171,6 +177,14 @@ class LoadAgent(Node):
         self.fault_duplicate = self._param('fault_duplicate', 0.0, 'probability to take one '
                                            'twice; run-wide changes: lb-param tune', float,
                                            below=1.0)
+        self.executor_kind = self._param(
+            'executor', 'simulated', "who runs the jobs: 'simulated' (p_i work units per "
+            "tick) or 'action' (a worker serving ExecuteJob, docs/workers.md)", str)
+        if self.executor_kind not in ('simulated', 'action'):
+            raise ParameterError(f'parameter executor: {self.executor_kind!r} is not allowed; '
+                                 "expected 'simulated' or 'action'")
+        self.max_attempts = self._param('max_attempts', 3, 'executions of a real job before '
+                                        'it fails (lost workers)', int, minimum=1)
         self.diag_period, self.diag_window = declare_thresholds(self)
         self._fault_rng = np.random.default_rng([self.agent_id, 4242])
         self.faults = {'dropped': 0, 'duplicated': 0}
@@ -190,6 +204,8 @@ class LoadAgent(Node):
                                             retry_ticks=retry, redistribution=redistribution)
             if not path:  # a one-agent view: the neighbours' productivities are not known
                 cfg = dataclasses.replace(cfg, productivities=())
+            cfg = dataclasses.replace(cfg, executor=self.executor_kind,
+                                      max_attempts=self.max_attempts)
         except ScenarioError as err:
             raise ParameterError(str(err)) from None
         self.mode = cfg.mode
@@ -259,6 +275,10 @@ class LoadAgent(Node):
                                      self._faulty(self._on_ack), CONTROL_QOS)
             self.create_subscription(TransferRequest, topics.request_topic(i),
                                      self._faulty(self._on_request), CONTROL_QOS)
+        self.real = None
+        if jobs:
+            from lb_consensus.nodes.real_jobs import RealJobs
+            self.real = RealJobs(self)
         if arrivals:
             self.create_subscription(JobArrivals, topics.arrivals_topic(i),
                                      self._faulty(self._on_arrivals), CONTROL_QOS)
@@ -518,6 +538,8 @@ class LoadAgent(Node):
                                     job_ids=[int(j) for j in box['completed']])
                 msg.header.stamp = self.get_clock().now().to_msg()
                 self._pub_done.publish(msg)
+            if box.get('results') and self.real is not None:
+                self.real.publish_results([EndedJob.from_data(e) for e in box['results']])
         core = self.core
         q = core.publish_state(t)
         msg = LoadStamped()
@@ -571,15 +593,9 @@ class LoadAgent(Node):
             act = TickActions(step_size=self.core.cfg.step_at(t))
         self.core.finish(t, act)
         if self.journal is not None:
-            snap = self.core.snapshot()
-            snap['outbox'] = {'tick': t, 'completed': list(act.completed)}
-            try:
-                self.journal.commit(t, snap)
-            except (JournalError, OSError, sqlite3.Error) as err:
-                # the run goes on without durability; /diagnostics says ERROR
-                if not self.journal_error:
-                    self.get_logger().error(f'journal commit of tick {t} failed: {err}')
-                self.journal_error = str(err)
+            self._last_outbox = {'tick': t, 'completed': list(act.completed),
+                                 'results': [e.data() for e in act.results]}
+            self._commit(t)
             held, self._held = self._held, []
             for pub, msg in held:
                 self._emit(pub, msg)
@@ -594,8 +610,33 @@ class LoadAgent(Node):
             msg = JobsCompleted(agent_id=self.agent_id, tick=t, job_ids=act.completed)
             msg.header.stamp = now
             self._pub_done.publish(msg)
+        if self.real is not None:
+            self.real.publish_results(act.results)
+            self.real.on_tick()
         if self.max_ticks and t + 1 >= self.max_ticks:
             self.done = True
+
+    _last_outbox: dict[str, Any] = {'tick': -1, 'completed': [], 'results': []}
+
+    def _commit(self, t: int) -> bool:
+        """Commit the core's snapshot (with the last finish's outbox) to the journal."""
+        if self.journal is None:
+            return False
+        snap = self.core.snapshot()
+        snap['outbox'] = self._last_outbox
+        try:
+            self.journal.commit(t, snap)
+        except (JournalError, OSError, sqlite3.Error) as err:
+            # the run goes on without durability; /diagnostics says ERROR
+            if not self.journal_error:
+                self.get_logger().error(f'journal commit of tick {t} failed: {err}')
+            self.journal_error = str(err)
+            return False
+        return True
+
+    def commit_now(self) -> bool:
+        """Commit between ticks (accepted submissions, before their answer leaves)."""
+        return self._commit(max(self.tick, 0))
 
     def summary(self) -> dict:
         """What this agent did and heard: per neighbour count, last load, latency."""

@@ -7,6 +7,7 @@ __all__ = [
     'TOPOLOGY_TOPIC', 'TUNING_TOPIC',
     'load_topic', 'transfer_topic', 'transfer_ack_topic', 'request_topic', 'arrivals_topic',
     'completed_topic', 'delay_topic', 'RESULTS_TOPIC', 'submit_service', 'execute_action',
+    'submitted_topic', 'started_topic', 'requeued_topic',
 ]
 
 PREFIX = 'lb/'  # every topic of an lb_consensus system starts with it (the recorder's filter)
@@ -64,3 +65,18 @@ def submit_service(agent_id: int) -> str:
 def execute_action(agent_id: int) -> str:
     """Action (ExecuteJob) that agent ``agent_id``'s worker serves and the agent calls."""
     return f'lb/agent_{agent_id}/execute'
+
+
+def submitted_topic(agent_id: int) -> str:
+    """JobArrivals: the real jobs agent ``agent_id`` accepted (a batch per submission)."""
+    return f'lb/agent_{agent_id}/submitted'
+
+
+def started_topic(agent_id: int) -> str:
+    """JobsCompleted-typed: the ids of the real jobs agent ``agent_id`` gave its worker."""
+    return f'lb/agent_{agent_id}/started'
+
+
+def requeued_topic(agent_id: int) -> str:
+    """JobsCompleted-typed: real jobs back to waiting after a lost execution."""
+    return f'lb/agent_{agent_id}/requeued'

@@ -1,0 +1,205 @@
+"""A LoadAgent's real jobs: the SubmitJobs service, the worker (ExecuteJob action client),
+and the records of what happened to each job (``core.realjobs``, docs/workers.md).
+
+Endpoints (jobs mode), relative to the run's namespace:
+
+- service ``lb/agent_<i>/submit`` (SubmitJobs): per job accepted or refused with the reason;
+  with a journal the accepted jobs are committed before the answer leaves;
+- ``lb/agent_<i>/submitted`` (JobArrivals, payloads left out): every accepted batch, the
+  jobs' entry into the job ledger; ``batch_id`` is the agent's submission sequence;
+- ``lb/agent_<i>/started`` / ``requeued`` (JobsCompleted-typed id lists): dispatched to the
+  worker / back to waiting after a lost execution;
+- ``lb/results`` (JobResult): one per real job that ended, after the commit of its tick
+  (with the tick's JobsCompleted, so the ledger sees it end like a simulated job);
+- action client ``lb/agent_<i>/execute`` (ExecuteJob) with ``executor:=action``: waiting
+  jobs go to the worker from the queue's head, one goal per job, up to
+  ``worker_concurrency`` at once, as soon as a slot is free (a result frees one). A worker
+  that vanishes (its server leaves the graph) loses its jobs' executions: they wait again,
+  up to ``max_attempts`` executions, then fail.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, TYPE_CHECKING
+
+from lb_consensus_msgs.action import ExecuteJob
+from lb_consensus_msgs.msg import JobArrivals, JobResult, JobsCompleted
+from lb_consensus_msgs.srv import SubmitJobs
+from rclpy.action import ActionClient
+
+from lb_consensus.core.agent_core import EndedJob, JobRecord
+from lb_consensus.core.realjobs import Limits
+from lb_consensus.nodes import topics
+from lb_consensus.nodes.common import ns_to_stamp, ParameterError, stamp_to_ns
+from lb_consensus.nodes.load_agent import jobs_to_msg  # (load_agent imports this lazily)
+from lb_consensus.nodes.qos import CONTROL_QOS
+
+if TYPE_CHECKING:
+    from lb_consensus.nodes.load_agent import LoadAgent
+
+__all__ = ['RealJobs', 'EXECUTORS']
+
+EXECUTORS = ('simulated', 'action')
+
+
+class RealJobs:
+    """The real-job endpoints of one LoadAgent (built in jobs mode only)."""
+
+    def __init__(self, agent: LoadAgent) -> None:
+        self.agent = agent
+        self.core = agent.core
+        i = agent.agent_id
+        self.limits = agent_limits(agent)
+        self.concurrency = int(agent._param('worker_concurrency', 1, 'jobs on the worker at '
+                                            'once (executor action)', int, minimum=1))
+        self.default_cost = float(agent._param(
+            'default_cost', 1.0, 'cost of a submitted job without one (work units)', float,
+            positive=True))
+        self._pub_results = agent.create_publisher(JobResult, topics.RESULTS_TOPIC, CONTROL_QOS)
+        self._pub_submitted = agent.create_publisher(JobArrivals, topics.submitted_topic(i),
+                                                     CONTROL_QOS)
+        self._pub_started = agent.create_publisher(JobsCompleted, topics.started_topic(i),
+                                                   CONTROL_QOS)
+        self._pub_requeued = agent.create_publisher(JobsCompleted, topics.requeued_topic(i),
+                                                    CONTROL_QOS)
+        self.client: ActionClient | None = None
+        if self.core.cfg.executor == 'action':
+            self.client = ActionClient(agent, ExecuteJob, topics.execute_action(i))
+        self._in_flight: dict[int, Any] = {}  # job id -> goal handle (None: not yet accepted)
+        agent.create_service(SubmitJobs, topics.submit_service(i), self.on_submit)
+
+    # -- submission -------------------------------------------------------------------------
+
+    def on_submit(self, request: SubmitJobs.Request,
+                  response: SubmitJobs.Response) -> SubmitJobs.Response:
+        agent = self.agent
+        jobs = [(str(j.key), float(j.cost) if j.has_cost else None, bytes(j.payload))
+                for j in request.jobs]
+        now_ns = agent.get_clock().now().nanoseconds
+        answers, accepted = self.core.submit(jobs, limits=self.limits,
+                                             default_cost=self.default_cost, tick=agent.tick,
+                                             now_ns=now_ns)
+        record = None
+        if accepted:
+            # the batch id: the agent's count of accepted jobs (journaled), unique per agent
+            record = JobArrivals(batch_id=self.core.counters['jobs_submitted'], tick=agent.tick,
+                                 target_agent=agent.agent_id,
+                                 jobs=jobs_to_msg([j._replace(payload=b'') for j in accepted]))
+            record.header.stamp = ns_to_stamp(now_ns)
+            agent.commit_now()  # durable before the answer and the record (with a journal)
+            self._pub_submitted.publish(record)
+        response.agent_id = agent.agent_id
+        response.accepted = [a for a, _, _ in answers]
+        response.job_ids = [i for _, i, _ in answers]
+        response.reasons = [r for _, _, r in answers]
+        if accepted:
+            self.dispatch()
+        return response
+
+    # -- the worker -------------------------------------------------------------------------
+
+    def dispatch(self) -> None:
+        """Send waiting jobs to the worker while it has free slots."""
+        if self.client is None or not self.client.server_is_ready():
+            return
+        free = self.concurrency - len(self._in_flight)
+        jobs = self.core.dispatch(free)
+        if not jobs:
+            return
+        msg = JobsCompleted(agent_id=self.agent.agent_id, tick=self.agent.tick,
+                            job_ids=[j.id for j in jobs])
+        msg.header.stamp = self.agent.get_clock().now().to_msg()
+        self._pub_started.publish(msg)
+        for job in jobs:
+            self._in_flight[job.id] = None
+            goal = ExecuteJob.Goal(jobs=jobs_to_msg([job]), agent_id=self.agent.agent_id)
+            future = self.client.send_goal_async(goal)
+            future.add_done_callback(lambda f, j=job.id: self._on_goal(j, f))
+
+    def _on_goal(self, job: int, future: Any) -> None:
+        if job not in self._in_flight:
+            return  # lost already (the worker vanished)
+        handle = future.result() if not future.exception() else None
+        if handle is None or not handle.accepted:
+            self._lost(job)
+            return
+        self._in_flight[job] = handle
+        handle.get_result_async().add_done_callback(lambda f, j=job: self._on_result(j, f))
+
+    def _on_result(self, job: int, future: Any) -> None:
+        if job not in self._in_flight:
+            return
+        del self._in_flight[job]
+        res = future.result() if not future.exception() else None
+        outcomes = list(res.result.outcomes) if res is not None else []
+        if not outcomes:  # aborted without an outcome: the execution is lost
+            self._requeued(job, self.core.on_outcome(job, None))
+        else:
+            o = outcomes[0]
+            self.core.on_outcome(job, EndedJob(
+                JobRecord(job, 0.0, 0, 0), int(o.status), str(o.reason),
+                str(res.result.worker), int(o.exit_code), stamp_to_ns(o.started),
+                stamp_to_ns(o.finished), int(o.output_bytes)))
+        self.dispatch()
+
+    def _lost(self, job: int) -> None:
+        self._in_flight.pop(job, None)
+        self._requeued(job, self.core.on_outcome(job, None))
+
+    def _requeued(self, job: int, what: str) -> None:
+        if what == 'requeued':
+            msg = JobsCompleted(agent_id=self.agent.agent_id, tick=self.agent.tick,
+                                job_ids=[job])
+            msg.header.stamp = self.agent.get_clock().now().to_msg()
+            self._pub_requeued.publish(msg)
+
+    def on_tick(self) -> None:
+        """Every finish: a worker gone from the graph loses what it ran; dispatch."""
+        if self.client is None:
+            return
+        if self._in_flight and not self.client.server_is_ready():
+            for job in list(self._in_flight):
+                self._lost(job)
+        self.dispatch()
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._in_flight)
+
+    # -- results ----------------------------------------------------------------------------
+
+    def publish_results(self, results: list[EndedJob]) -> None:
+        """One JobResult per real job that ended (after the tick's commit)."""
+        agent = self.agent
+        now = agent.get_clock().now()
+        for e in results:
+            if not e.job.key:
+                continue
+            started = e.started_ns or now.nanoseconds
+            finished = e.finished_ns or now.nanoseconds
+            measured = (finished - started) / 1e9 / agent.tick_period * self.core.p
+            msg = JobResult(job_id=e.job.id, key=e.job.key, agent_id=agent.agent_id,
+                            worker=e.worker, status=e.status, attempts=e.job.attempts,
+                            reason=e.reason, exit_code=e.exit_code,
+                            submitted=ns_to_stamp(e.job.arrival_ns),
+                            started=ns_to_stamp(started), finished=ns_to_stamp(finished),
+                            cost=e.job.complexity,
+                            measured_cost=measured if math.isfinite(measured) else 0.0,
+                            output_bytes=e.output_bytes)
+            msg.header.stamp = now.to_msg()
+            self._pub_results.publish(msg)
+
+
+def agent_limits(agent: LoadAgent) -> Limits:
+    """The submission bounds (node parameters)."""
+    max_jobs = agent._param('max_jobs', 10_000, 'jobs waiting at most (submissions over it '
+                            'are refused)', int, minimum=1)
+    max_work = agent._param('max_work', 1e6, 'work units waiting at most', float,
+                            positive=True)
+    max_payload = agent._param('max_payload_bytes', 65_536, 'largest payload accepted',
+                               int, minimum=0)
+    try:
+        return Limits(max_jobs, max_work, max_payload)
+    except ValueError as err:
+        raise ParameterError(str(err)) from None
