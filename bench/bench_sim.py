@@ -15,7 +15,8 @@ with its arrival stream, ``--mode paper --replicas 64 --ticks 600 --workers 2
 --record-every 10``: the averaged-model distance, the bands, sim.npz and bands.png):
 agent-ticks/s over the command's whole wall time, median of 3, and the ratio of case (a)'s
 2-worker kernel rate to it (target: within 1.5x), plus the ratio to kernel runs made just
-before each command run (the machine is shared: the pair is less exposed to drift).
+before each command run (the machine is shared: the pair is less exposed to drift);
+``fluid_command_no_plot`` the same with ``--no-plot`` (no bands.png, no matplotlib).
 Prints the JSON and writes it to --out.
 """
 
@@ -124,7 +125,8 @@ def _lb_sim() -> list[str]:
                                                   'lb_consensus.cli.sim']
 
 
-def command_bench(*, replicas: int, ticks: int, repeats: int, kernel_rate: float) -> dict:
+def command_bench(*, replicas: int, ticks: int, repeats: int, kernel_rate: float,
+                  extra: tuple[str, ...] = ()) -> dict:
     """(d) the lb-sim command on ring_1024 (fluid, its stream, the theory distance, bands,
     files, the plot) in a subprocess running this checkout: wall, agent-ticks/s and the
     ratio of the fluid kernel's 2-worker rate (``kernel_rate``, case (a)) to it.
@@ -139,7 +141,7 @@ def command_bench(*, replicas: int, ticks: int, repeats: int, kernel_rate: float
         [str(REPO)] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p])}
     walls, sim_walls, kernel_rates = [], [], []
     options = ['--mode', 'paper', '--replicas', str(replicas), '--ticks', str(ticks),
-               '--workers', '2', '--record-every', '10']
+               '--workers', '2', '--record-every', '10', *extra]
     shown = 'lb-sim config/ring_1024.yaml ' + ' '.join(options)
     with tempfile.TemporaryDirectory(prefix='bench_sim_') as tmp:
         args = _lb_sim() + [str(REPO / 'config' / 'ring_1024.yaml'), *options, '--out', tmp,
@@ -278,6 +280,10 @@ def main(argv: list[str] | None = None) -> int:
     command = command_bench(replicas=64, ticks=60 if args.quick else 600,
                             repeats=1 if args.quick else 3,
                             kernel_rate=fluid['workers_2']['agent_ticks_per_s'])
+    no_plot = command_bench(replicas=64, ticks=60 if args.quick else 600,
+                            repeats=1 if args.quick else 3,
+                            kernel_rate=fluid['workers_2']['agent_ticks_per_s'],
+                            extra=('--no-plot',))
     jobs = [] if args.quick else jobs_bench()
     ensemble = ensemble_bench(replicas=20 if args.quick else 200, ticks=400,
                               repeats=1 if args.quick else 3)
@@ -286,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
                     'numpy': np.__version__, 'processor': platform.processor()},
         'fluid': fluid,
         'fluid_command': command,
+        'fluid_command_no_plot': no_plot,
         'jobs': jobs,
         'jobs_ensemble': ensemble,
         'targets': {'fluid_agent_ticks_per_s': FLUID_TARGET,
