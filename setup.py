@@ -34,6 +34,8 @@ setup(
             'bag_recorder = lb_consensus.nodes.bag_recorder:main',
             'agent_host = lb_consensus.nodes.agent_host:main',
             'run_coordinator = lb_consensus.nodes.run_coordinator:main',
+            'sleep_worker = lb_consensus.nodes.workers:sleep_main',
+            'command_worker = lb_consensus.nodes.workers:command_main',
             # command-line tools
             'lb-demo-exchange = lb_consensus.cli.demo_exchange:main',
             'lb-theory = lb_consensus.cli.theory:main',
