@@ -105,6 +105,14 @@ def options() -> Parser:
     parser.add_argument('--agents-per-process', type=int, default=1, metavar='K')
     parser.add_argument('--mode', choices=('paper', 'jobs'), help="default: the scenario's")
     parser.add_argument('--tick-period', type=float, default=0.1, help='seconds per tick')
+    parser.add_argument('--executor', choices=('simulated', 'action', 'sleep'),
+                        default='simulated', help="who runs the jobs: 'simulated' (p_i work "
+                        "units per tick), 'action' (workers you start, docs/workers.md) or "
+                        "'sleep' (a sleep_worker per agent, speed p_i / tick period); "
+                        'real jobs: lb-submit')
+    parser.add_argument('--worker-concurrency', type=int, default=1, metavar='C',
+                        help='jobs each agent runs on its worker at once (executor action '
+                        'or sleep)')
     parser.add_argument('--no-redistribution', action='store_true',
                         help='the baseline: agents serve only their own jobs')
     parser.add_argument('--restart', action='store_true',
@@ -189,6 +197,9 @@ def _parse_kills(specs: list[str], names) -> list[tuple[float, str]]:
 def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
     """The scenario, the ticks to run and this host's agents; LaunchError for a bad option."""
     scenario = load_scenario(args.config)
+    if args.worker_concurrency < 1:
+        raise LaunchError(f'--worker-concurrency: {args.worker_concurrency} is not allowed; '
+                          'expected an integer >= 1')
     if args.tick_period <= 0 or args.agents_per_process < 1:
         raise LaunchError('--tick-period must be > 0 and --agents-per-process >= 1')
     for flag, value in (('--fault-drop', args.fault_drop),
@@ -296,7 +307,8 @@ def _run(args: argparse.Namespace) -> int:
                  readers_elsewhere=1 + args.hosts - 1),
              params_file=(logs / 'params.yaml').resolve(),
              user_params=[f.resolve() for f in args.params_file],
-             parameter_services=scenario.n <= MAX_PARAMETER_SERVICES)
+             parameter_services=scenario.n <= MAX_PARAMETER_SERVICES,
+             executor=args.executor, worker_concurrency=args.worker_concurrency)
     p.write_parameters(logs / 'params.yaml', f'the parameters of the run {scenario.name}, '
                        f'written by lb-launch')
     kills = _parse_kills(args.kill, list(p.commands))

@@ -6,9 +6,10 @@ payload that a worker runs. The rules, shared by the agents, the workers, ``lb-s
 the analysis:
 
 * **Ids.** Every accepted copy of a job gets its own network id, ``job_id(agent, seq)``:
-  the top bit set (a simulated job's id never has it), the accepting agent and its
-  sequence number (journaled). So the ledger follows each copy exactly as it follows a
-  simulated job (in one queue, in one transfer, running, or ended).
+  bit 62 set (a simulated job's id never has it; ids stay in int64, as the analysis'
+  arrays hold them), the accepting agent and its sequence number (journaled). So the
+  ledger follows each copy exactly as it follows a simulated job (in one queue, in one
+  transfer, running, or ended).
 * **Keys.** An agent refuses a key it has accepted before (``duplicate key``). The same key
   accepted by two agents (a client that retried elsewhere after a lost answer) is two
   copies: both may run (at least once), the analysis counts the key's first success once
@@ -28,8 +29,8 @@ import math
 __all__ = ['REAL_BIT', 'MAX_KEY_CHARS', 'Limits', 'REASONS', 'STATUSES', 'job_id',
            'is_real', 'agent_of', 'check_submission']
 
-REAL_BIT = 1 << 63
-_AGENT_SHIFT = 40  # 2^40 submissions per agent, 2^23 agents
+REAL_BIT = 1 << 62
+_AGENT_SHIFT = 40  # 2^40 submissions per agent, 2^22 agents
 MAX_KEY_CHARS = 256
 
 # the first words of every refusal (SubmitJobs' reasons), as lb-submit groups them
@@ -41,7 +42,7 @@ STATUSES = {0: 'succeeded', 1: 'failed', 2: 'timed_out', 3: 'cancelled'}
 
 def job_id(agent: int, seq: int) -> int:
     """The network id of the ``seq``-th job that agent ``agent`` accepted."""
-    if not 0 <= agent < 1 << (63 - _AGENT_SHIFT) or not 0 <= seq < 1 << _AGENT_SHIFT:
+    if not 0 <= agent < 1 << (62 - _AGENT_SHIFT) or not 0 <= seq < 1 << _AGENT_SHIFT:
         raise ValueError(f'job_id: agent {agent} / seq {seq} out of range')
     return REAL_BIT | agent << _AGENT_SHIFT | seq
 

@@ -155,8 +155,8 @@ class BagRecorder(Node):
             return
         for topic, types in self.get_topic_names_and_types():
             if (not topic.startswith(self.topics_prefix) or self.writer.has_topic(topic)
-                    or topic in self.ignored):
-                continue
+                    or topic in self.ignored or '/_action/' in topic):
+                continue  # (an action's hidden topics: the workers' ExecuteJob, not recorded)
             why = self._subscribe(topic, types)
             if why:  # a permanent reason: say it once
                 self.ignored[topic] = why

@@ -135,7 +135,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          agents: list[int] | None = None, job_source: bool = True,
          start: Start | None = Start(), run_namespace: str = '',
          params_file: Path | None = None, user_params: Sequence[Path] = (),
-         parameter_services: bool = True) -> Plan:
+         parameter_services: bool = True, executor: str = 'simulated',
+         worker_concurrency: int = 1) -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
@@ -144,6 +145,11 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     the command lines (``-p``), or, with ``params_file``, into that ROS 2 parameter file
     (``Plan.write_parameters`` writes it; ``Plan.parameters`` is its content), followed by
     the ``user_params`` files, whose values win (rcl applies them in order).
+
+    ``executor``: 'simulated' (the agents serve p_i per tick), 'action' (they dispatch to
+    workers that the user starts, docs/workers.md) or 'sleep' (action, and a
+    ``sleep_worker`` per agent, ``worker_<i>``, of speed p_i / tick_period: work units per
+    second matching the agent's productivity).
     """
     ns = namespace(run_namespace)
     run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
@@ -156,6 +162,9 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
                                           ('fault_duplicate', faults[1])) if v})
     if mode:
         run['mode'] = mode
+    if executor != 'simulated':
+        run['executor'] = 'action'
+        run['worker_concurrency'] = int(worker_concurrency)
     p = Plan()
     p.parameters[ALL_NODES] = run
     if bag is not None:
@@ -182,6 +191,13 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
                                *args(p.parameters[f'{ALL_NAMESPACES}/bag_recorder'])])
     if start is not None:
         _coordinator(p, start, bag is not None, args)
+    if executor == 'sleep':  # after the coordinator: workers do not read lb/control
+        for i in (list(range(scenario.n)) if agents is None else agents):
+            speed = float(scenario.agents.productivity[i]) / float(tick_period)
+            p.add(f'worker_{i}', [executable('sleep_worker'), '--ros-args', *head, '-r',
+                                  f'__node:=worker_{i}', '-p', f'agent_id:={i}', '-p',
+                                  f'speed:={speed!r}', '-p',
+                                  f'max_goals:={max(int(worker_concurrency), 16)}'])
     return p
 
 

@@ -24,7 +24,8 @@ import math
 from typing import Any, TYPE_CHECKING
 
 from lb_consensus_msgs.action import ExecuteJob
-from lb_consensus_msgs.msg import JobArrivals, JobResult, JobsCompleted
+from action_msgs.msg import GoalStatus
+from lb_consensus_msgs.msg import JobArrivals, JobOutcome, JobResult, JobsCompleted
 from lb_consensus_msgs.srv import SubmitJobs
 from rclpy.action import ActionClient
 
@@ -133,7 +134,10 @@ class RealJobs:
         del self._in_flight[job]
         res = future.result() if not future.exception() else None
         outcomes = list(res.result.outcomes) if res is not None else []
-        if not outcomes:  # aborted without an outcome: the execution is lost
+        # aborted (a worker stopping: its jobs CANCELLED) or without an outcome: the
+        # execution is lost, the job waits again
+        if not outcomes or (res.status == GoalStatus.STATUS_ABORTED and all(
+                o.status == JobOutcome.CANCELLED for o in outcomes)):
             self._requeued(job, self.core.on_outcome(job, None))
         else:
             o = outcomes[0]

@@ -56,11 +56,12 @@ def load_readers(scenario: Scenario) -> dict[int, int]:
 
 def recorder_hears_all(node: Node) -> bool:
     """The bag recorder subscribes to every lb/ topic that has a publisher (but lb/control,
-    which it takes transient-local when it is published)."""
+    which it takes transient-local when it is published, and the hidden topics of the
+    workers' ExecuteJob actions, ``.../_action/...``, which it does not record)."""
     control = node.resolve_topic_name(topics.CONTROL_TOPIC)
     prefix = node.resolve_topic_name(topics.PREFIX.rstrip('/')) + '/'
     for name, _ in node.get_topic_names_and_types():
-        if not name.startswith(prefix) or name == control:
+        if not name.startswith(prefix) or name == control or '/_action/' in name:
             continue
         if not node.get_publishers_info_by_topic(name):
             continue
