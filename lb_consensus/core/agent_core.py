@@ -176,6 +176,23 @@ class AgentQueue:
         taken.reverse()
         return taken
 
+    def take_waiting(self, amount: float, keep_head: bool) -> list[JobRecord]:
+        """Whole jobs from the tail up to ``amount`` work units, at least one, keeping the
+        head when it is in service (``keep_head``): a planned shutdown's hand-off."""
+        taken: list[JobRecord] = []
+        left = amount
+        while len(self._jobs) > (1 if keep_head else 0) and (not taken or
+                                                            self._jobs[-1].complexity <= left):
+            job = self._jobs.pop()
+            self._moved_tick.pop(job.id, None)
+            left -= job.complexity
+            self.work -= job.complexity
+            taken.append(job)
+        if not self._jobs:
+            self.work, self.head_remaining = 0.0, 0.0
+        taken.reverse()
+        return taken
+
     def snapshot(self) -> dict[str, Any]:
         """The queue as plain data (jobs head first, the head's remaining work)."""
         return {'jobs': [job_data(j) for j in self._jobs],
@@ -586,6 +603,9 @@ class AgentCore:
             return Ack(False, len(jobs), work, f'addressed to agent {receiver}')
         if self.cfg.mode != 'jobs':
             return Ack(False, len(jobs), work, 'this agent runs the fluid (paper) mode')
+        floor, ids = self._applied.get(sender, (0, set()))
+        if self.stopping and not (transfer_id < floor or transfer_id in ids):
+            return Ack(False, len(jobs), work, 'agent stopping')  # the sender takes them back
         if sender not in self._in_index and sender not in self._out:
             self.counters['transfers_refused'] += 1
             return Ack(False, len(jobs), work, f'agent {sender} is not a neighbour in E_max')
@@ -705,6 +725,37 @@ class AgentCore:
         self.counters['jobs_requeued'] += 1
         return 'requeued'
 
+    def handoff(self, t: int, targets: Sequence[int], out: TickActions) -> int:
+        """A planned shutdown (``stopping``): every waiting job to ``targets`` (shares of
+        the work in proportion to their productivities), as transfers with acknowledgements;
+        a refused one comes back and goes again at the next call. Returns the jobs sent."""
+        self._merge_inbox(t)
+        if not targets or self.cfg.mode != 'jobs':
+            return 0
+        keep_head = False  # a job in the simulated service moves too (its work restarts)
+        prod = self.cfg.productivities
+        weights = [prod[j] if prod else 1.0 for j in targets]
+        sent = 0
+        total = self.queue.work - (self.queue.head_remaining if keep_head else 0.0)
+        for k, (j, w) in enumerate(zip(targets, weights)):
+            share = math.inf if k == len(targets) - 1 else total * w / sum(weights)
+            jobs = self.queue.take_waiting(share, keep_head)
+            if not jobs:
+                continue
+            tid = self._next_tid
+            self._next_tid += 1
+            self._pending[tid] = _Pending(j, jobs, t, 0, t)
+            self.counters['transfers_sent'] += 1
+            out.transfers.append(OutTransfer(tid, j, t, 0, self.acked_below, tuple(jobs)))
+            sent += len(jobs)
+        return sent
+
+    @property
+    def drained(self) -> bool:
+        """Nothing left here: no waiting job, no unacknowledged transfer, nothing on the
+        worker (a planned shutdown may end)."""
+        return not (len(self.queue) or self._inbox or self._pending or self._running)
+
     # -- the tick ---------------------------------------------------------------------------
 
     def publish_state(self, t: int) -> float:
@@ -797,7 +848,7 @@ class AgentCore:
         self.counters['measurements_used'] += len(used)
         own = self._own_snapshot + protocol.noise(self.rng, cfg.noise, cfg.sigma_own, ())
         y_own = own / self.p
-        if used and cfg.redistribution:
+        if used and cfg.redistribution and not self.stopping:
             p_nb = np.array([m.productivity for _, m in used])
             q_nb = np.array([m.queue for _, m in used])
             q_nb = q_nb + protocol.noise(self.rng, cfg.noise, cfg.sigma_neighbor, len(used))

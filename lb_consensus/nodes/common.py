@@ -393,15 +393,29 @@ def run_node(name: str, build: Callable[[], NodeT], *,
              done: Callable[[NodeT], bool] | None = None,
              grace_s: Callable[[NodeT], float] = lambda node: 0.0,
              at_exit: Callable[[NodeT], Any] | None = None,
-             args: list[str] | None = None) -> int:
+             args: list[str] | None = None,
+             on_sigterm: Callable[[NodeT], Any] | None = None) -> int:
     """The Jazzy main(): init, build, spin until done (or Ctrl-C), grace period, shut down.
 
-    A ParameterError while building is one line on stderr and exit code 2.
+    A ParameterError while building is one line on stderr and exit code 2. With
+    ``on_sigterm``, SIGTERM calls it (a planned shutdown the node carries out until ``done``)
+    instead of stopping at once; a second SIGTERM stops at once.
     """
-    rclpy.init(args=args)
+    import signal
+
+    if on_sigterm is None:
+        rclpy.init(args=args)
+    else:
+        from rclpy.signals import SignalHandlerOptions
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGINT)
     node: NodeT | None = None
     try:
-        node = build()
+        node = built = build()
+        if on_sigterm is not None:
+            def planned(signum: int, frame: Any) -> None:
+                signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+                on_sigterm(built)
+            signal.signal(signal.SIGTERM, planned)
         while rclpy.ok() and not (done is not None and done(node)):
             rclpy.spin_once(node, timeout_sec=0.05)
         end = time.monotonic() + grace_s(node)

@@ -32,6 +32,7 @@ from collections import deque
 import dataclasses
 import functools
 import json
+import math
 import sqlite3
 import sys
 import time
@@ -185,6 +186,10 @@ class LoadAgent(Node):
                                  "expected 'simulated' or 'action'")
         self.max_attempts = self._param('max_attempts', 3, 'executions of a real job before '
                                         'it fails (lost workers)', int, minimum=1)
+        self.drain_timeout = self._param('drain_timeout', 30.0, 'seconds a planned shutdown '
+                                         '(SIGTERM) waits for its hand-off to be '
+                                         'acknowledged and its running jobs to end', float,
+                                         positive=True)
         self.diag_period, self.diag_window = declare_thresholds(self)
         self._fault_rng = np.random.default_rng([self.agent_id, 4242])
         self.faults = {'dropped': 0, 'duplicated': 0}
@@ -592,6 +597,8 @@ class LoadAgent(Node):
         if act is None:  # no step in this tick (a restarted agent starts on a publish phase)
             act = TickActions(step_size=self.core.cfg.step_at(t))
         self.core.finish(t, act)
+        if self.core.stopping:
+            self.core.handoff(t, self._handoff_targets(), act)
         if self.journal is not None:
             self._last_outbox = {'tick': t, 'completed': list(act.completed),
                                  'results': [e.data() for e in act.results]}
@@ -615,6 +622,45 @@ class LoadAgent(Node):
             self.real.on_tick()
         if self.max_ticks and t + 1 >= self.max_ticks:
             self.done = True
+        if self.core.stopping and (self.core.drained or
+                                   time.monotonic() > self._handoff_deadline):
+            self._end_handoff()
+
+    _handoff_deadline = math.inf
+
+    def begin_handoff(self) -> None:
+        """A planned shutdown (SIGTERM): refuse submissions and transfers, hand every
+        waiting job to the neighbours, wait for the acknowledgements and the running jobs
+        (at most ``drain_timeout``), then stop."""
+        if self.core.stopping:
+            return
+        self.core.stopping = True
+        self._handoff_deadline = time.monotonic() + self.drain_timeout
+        waiting = len(self.core.queued_ids())
+        self.get_logger().info(
+            f'SIGTERM: handing {waiting} waiting jobs to agents '
+            f'{self._handoff_targets()}, then stopping')
+        if self.clock is None or self.core.drained:  # not ticking: nothing moves
+            self._end_handoff()
+
+    def _end_handoff(self) -> None:
+        c = self.core
+        left = len(c.queued_ids()) + c.pending_count + len(c.running_ids)
+        if left:
+            self.get_logger().warning(
+                f'planned shutdown after {self.drain_timeout} s with {len(c.queued_ids())} '
+                f'jobs waiting, {c.pending_count} transfers unacknowledged and '
+                f'{len(c.running_ids)} jobs running' +
+                (' (all in the journal)' if self.journal is not None else ''))
+        else:
+            self.get_logger().info('planned shutdown: every job handed off')
+        self.done = True
+
+    def _handoff_targets(self) -> list[int]:
+        """The neighbours a planned shutdown hands jobs to (the ring of ring_random)."""
+        cfg = self.core.cfg
+        return sorted(self._ring if self.scenario.links.kind == 'ring_random' else
+                      set(cfg.in_links) | set(cfg.out_links))
 
     _last_outbox: dict[str, Any] = {'tick': -1, 'completed': [], 'results': []}
 
@@ -675,7 +721,8 @@ def main(args: list[str] | None = None) -> int:
             print(json.dumps(node.summary()), flush=True)
     # after the last tick, a grace period: neighbours still hear it, pending acks come back
     return run_node('load_agent', LoadAgent, done=lambda n: n.done,
-                    grace_s=lambda n: 3 * n.tick_period + 0.5, at_exit=at_exit, args=args)
+                    grace_s=lambda n: 3 * n.tick_period + 0.5, at_exit=at_exit, args=args,
+                    on_sigterm=lambda n: n.begin_handoff())
 
 
 if __name__ == '__main__':

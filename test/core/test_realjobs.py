@@ -129,3 +129,36 @@ def test_the_simulated_executor_reports_results_of_real_jobs():
     out = c.finish(0, TickActions(step_size=0.1))
     assert out.completed == [job.id] and [e.job.key for e in out.results] == ['a']
     assert out.results[0].status == 0 and out.results[0].worker == 'simulated'
+
+
+def test_a_planned_shutdown_hands_every_waiting_job_to_the_neighbours():
+    c = core(executor='simulated', agent=3)
+    _, jobs = submit(c, [(f'k{i}', 1.0 + i % 3, b'') for i in range(12)])
+    c.stopping = True
+    out = TickActions(step_size=0.1)
+    targets = [1, 4]
+    assert c.handoff(0, targets, out) == 12
+    assert {t.receiver for t in out.transfers} == set(targets) and len(c.queue) == 0
+    sent = sorted(j.id for t in out.transfers for j in t.jobs)
+    assert sent == sorted(j.id for j in jobs)  # each once
+    shares = {t.receiver: sum(j.complexity for j in t.jobs) for t in out.transfers}
+    p = SIX.agents.productivity
+    assert shares[4] / sum(shares.values()) == pytest.approx(p[4] / (p[1] + p[4]), abs=0.2)
+    assert not c.drained  # until the receivers acknowledge
+    refused = out.transfers[0]
+    c.on_ack(refused.transfer_id, refused.receiver, False, 0)  # refused: back in the queue
+    c.on_ack(out.transfers[1].transfer_id, out.transfers[1].receiver, True, 0)
+    assert sorted(c.queued_ids()) == sorted(j.id for j in refused.jobs)
+    again = TickActions(step_size=0.1)
+    c.handoff(1, targets, again)
+    for tr in again.transfers:
+        c.on_ack(tr.transfer_id, tr.receiver, True, 1)
+    assert c.drained and c.counters['jobs_sent'] == 12
+
+
+def test_a_stopping_agent_refuses_new_transfers_and_pulls_nothing():
+    c = core(executor='simulated', agent=3)
+    c.stopping = True
+    job = submit(core(agent=1), [('x', 1.0, b'')])[1][0]
+    ack = c.on_transfer(4, 3, 0, 0, [job], 0)
+    assert not ack.accepted and ack.reason == 'agent stopping' and c.queued_ids() == []
