@@ -14,6 +14,8 @@ any machine. The steps, each a function of the previous one's result:
    double completions, completions by an agent that did not hold it, lost jobs, jobs from
    nowhere; per agent counts against the last LoadStamped). Paper (fluid) mode: the work
    ledger (the fluid protocol creates and destroys work).
+   :func:`real_jobs`: a bag with real jobs (submitted by clients, run by workers): every
+   accepted copy ended, waiting, running or in transfer, each key's result counted once.
 4. :func:`estimates`: delay distribution p_k (per link and overall), link frequencies, the
    measurement noise (from the residual of the published control against the control
    recomputed from the true queues, the delays used and the weights), the network latency.
@@ -40,9 +42,13 @@ from lb_consensus.analysis.estimates import (
     LinkDelays, LinkEstimate, NoiseEstimate, NominalNoise, PairCorrelation)
 from lb_consensus.analysis.ledger import (
     AgentCheck, BatchCounts, Finding, FindingCounts, FindingLists, FINDINGS, HeldAtEnd,
-    JobLedger, Ledger, ledger, LedgerStatus, MissingMessages, TransferCounts, WorkLedger)
+    JobLedger, JobStates, Ledger, ledger, ledger_states, LedgerStatus, MissingMessages,
+    TransferCounts, WorkLedger)
 from lb_consensus.analysis.metrics import FinalFigures, Metrics, metrics, Sojourn, SojournStats
-from lb_consensus.analysis.run import AnalysisError, ArrivedJobs, load_run, Run, Tuning
+from lb_consensus.analysis.realjobs import (FailedCounts, RealAgent, RealDuplicates, RealJobs,
+                                            real_jobs, RealSojourn, RealStatus)
+from lb_consensus.analysis.run import (AnalysisError, ArrivedJobs, load_run, RealRecords, Run,
+                                       Tuning)
 from lb_consensus.analysis.segments import (LateSwitch, Segment, segment_scenario, SegmentModel,
                                             segments)
 from lb_consensus.analysis.summary import (analyse_ensemble, analyse_run, AnalysisResult,
@@ -52,8 +58,8 @@ from lb_consensus.analysis.twin import (Coverage, DistanceRank, Floor, RunFloor,
 
 __all__ = ['AnalysisError', 'Run', 'analyse_ensemble', 'analyse_run', 'compare_theory',
            'estimated_scenario',
-           'estimates', 'ledger', 'load_run', 'metrics', 'segment_scenario', 'segments',
-           'summary_rows',
+           'estimates', 'ledger', 'ledger_states', 'load_run', 'metrics', 'real_jobs',
+           'segment_scenario', 'segments', 'summary_rows',
            # the results, typed (keys as in ``lb-analyze --json``; report.Numbers is its JSON)
            'AnalysisResult', 'ArrivedJobs', 'Metrics', 'FinalFigures', 'Sojourn',
            'SojournStats', 'Ledger', 'JobLedger', 'WorkLedger', 'AgentCheck', 'BatchCounts',
@@ -65,4 +71,6 @@ __all__ = ['AnalysisError', 'Run', 'analyse_ensemble', 'analyse_run', 'compare_t
            'Assumption', 'A3Assumption', 'DelayAssumption', 'LinkAssumption',
            'NoiseAssumption', 'StepAssumption', 'Tuning', 'Segment', 'SegmentModel',
            'LateSwitch', 'EnsembleResult', 'Twin', 'TwinSkipped', 'RunTwin', 'SimInfo',
-           'Coverage', 'DistanceRank', 'Floor', 'RunFloor', 'TimeToEpsRow']
+           'Coverage', 'DistanceRank', 'Floor', 'RunFloor', 'TimeToEpsRow',
+           'JobStates', 'RealRecords', 'RealJobs', 'RealStatus', 'FailedCounts',
+           'RealDuplicates', 'RealSojourn', 'RealAgent']

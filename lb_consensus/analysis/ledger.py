@@ -1,18 +1,30 @@
-"""The job ledger of a run: every job completed once, queued or in flight."""
+"""The job ledger of a run: every job completed once, queued or in flight.
+
+Real jobs (``Run.real``) are jobs like the others here: they arrive when an agent accepts
+them, move in transfers and end on ``lb/agent_<i>/completed``. Three differences: a real job
+that is running (started on its worker, not requeued nor ended) has left its agent's queue,
+so an agent's reported ``jobs_queued`` is checked against the jobs waiting in its queue (or
+waiting and running: either count is taken); a running job is never a lost one; and a real
+job that ends twice (run again: at least once) is not a double completion here, the real
+jobs' section (``analysis.realjobs``) counts its results by key. :func:`ledger_states` also
+returns where each job is at the end (:class:`JobStates`).
+"""
 
 
 from __future__ import annotations
 
 import math
-from typing import Literal, TypedDict
+from typing import Literal, NamedTuple, NotRequired, TypedDict
 
 import numpy as np
 
-from lb_consensus.analysis.run import _last_rows, ArrivedJobs, Run
+from lb_consensus.analysis.run import (_last_rows, _submitted_before, ArrivedJobs, job_name,
+                                       real_ids, RealRecords, Run)
+from lb_consensus.core.realjobs import REAL_BIT
 
 __all__ = ['AgentCheck', 'BatchCounts', 'FINDINGS', 'Finding', 'FindingCounts', 'FindingLists',
-           'HeldAtEnd', 'JobLedger', 'Ledger', 'LedgerStatus', 'MissingMessages',
-           'TransferCounts', 'WorkLedger', 'ledger']
+           'HeldAtEnd', 'JobLedger', 'JobStates', 'Ledger', 'LedgerStatus', 'MissingMessages',
+           'TransferCounts', 'WorkLedger', 'ledger', 'ledger_states']
 
 
 # -- the results ----------------------------------------------------------------------------
@@ -70,7 +82,7 @@ class LedgerStatus(TypedDict):
     new: int  # jobs of arrival batches
     completed: int  # jobs completed at least once
     in_flight: int  # jobs in a transfer not yet accepted at the end
-    queued: int  # jobs in a queue at the end (less the lost ones)
+    queued: int  # jobs in a queue at the end (less the lost ones; real jobs running included)
     accounted: int  # completed + in flight + queued + lost
 
 
@@ -88,12 +100,13 @@ class AgentCheck(TypedDict):
     agent: int  # agent id
     tick: int | None  # of its last LoadStamped (None: it published none)
     reported_queued: int | None  # jobs_queued in that LoadStamped (None: none or no value)
-    reconstructed_queued: int  # jobs queued then, rebuilt from the bag's events
+    reconstructed_queued: int  # jobs queued then, rebuilt from the bag's events (waiting)
+    running: NotRequired[int]  # real jobs running then (a bag with real jobs)
     reported_pending: int | None  # transfers_pending in that LoadStamped (None: none or no value)
     pending_low: int  # fewest transfers pending the bag allows then
     pending_high: int  # most transfers pending the bag allows then
     pending_ok: bool  # reported_pending in [pending_low, pending_high] (True if None)
-    ok: bool  # reported_queued == reconstructed_queued and pending_ok
+    ok: bool  # reported_queued == reconstructed_queued (+ running) and pending_ok
 
 
 class MissingMessages(TypedDict):
@@ -148,11 +161,31 @@ class JobLedger(TypedDict):
 Ledger = WorkLedger | JobLedger
 
 
+class JobStates(NamedTuple):
+    """Where each job of ``Run.arrived_jobs`` (by its index) is at the end of the bag."""
+
+    index_of: dict[int, int]  # job id -> its index in Run.arrived_jobs
+    holder: np.ndarray  # (J,) int64 the agent that holds it (the sender while in flight)
+    in_flight: np.ndarray  # (J,) bool: in a transfer not yet accepted
+    completed: np.ndarray  # (J,) int64 how many times it was completed
+    running: np.ndarray  # (J,) bool: a real job on its holder's worker at the end
+    lost: np.ndarray  # (J,) bool: found lost (its holder reports fewer jobs)
+
+
 # -- the ledger -----------------------------------------------------------------------------
 
 def ledger(run: Run, *, max_listed: int = 50) -> Ledger:
     """The job ledger (jobs mode) or the work ledger (paper mode); ``balanced`` says all."""
-    return _job_ledger(run, max_listed) if run.mode == 'jobs' else _work_ledger(run)
+    return ledger_states(run, max_listed=max_listed)[0]
+
+
+def ledger_states(run: Run, *, max_listed: int = 50) -> tuple[Ledger, JobStates | None]:
+    """:func:`ledger`, and in jobs mode where each job is at the end (None in paper mode)."""
+    if run.mode != 'jobs':
+        return _work_ledger(run), None
+    led, replay = _job_ledger(run, max_listed)
+    return led, JobStates(replay.index, replay.holder, replay.in_flight >= 0,
+                          replay.completed, replay.running_end, replay.lost)
 
 
 def _work_ledger(run: Run) -> WorkLedger:
@@ -337,6 +370,8 @@ class _JobReplay:
         self.completed = np.zeros(J, dtype=np.int64)
         self.completed_by = np.full(J, -1, dtype=np.int64)
         self.completed_tick = np.full(J, -1, dtype=np.int64)
+        self.running_end = np.zeros(J, dtype=bool)  # real jobs running at the end
+        self.lost = np.zeros(J, dtype=bool)  # found lost by the agents' last reports
         self._accepted: set[int] = set()   # acks applied
         # (job, receiver) -> its accepted transfers (acks): an agent that took a job in and
         # sent it on (or completed it) within one tick, or whose tick lags, has events in an
@@ -366,7 +401,7 @@ class _JobReplay:
         for j in self.tr.jobs_of.get(row, []):
             k = self.index.get(j)
             if k is None:
-                self.found.note('from_nowhere', f'job {j}: in transfer '
+                self.found.note('from_nowhere', f'job {job_name(j)}: in transfer '
                                 f'{int(self.tr.sent["transfer_id"][row])} of agent {s} at tick '
                                 f'{tick}, but it never arrived')
                 continue
@@ -374,8 +409,8 @@ class _JobReplay:
                 self._accept_early(j, s)
             if self.holder[k] != s or self.completed[k]:
                 self.found.note('moved_by_non_holder',
-                                f'job {j}: sent by agent {s} at tick {tick}, held by agent '
-                                f'{int(self.holder[k])}'
+                                f'job {job_name(j)}: sent by agent {s} at tick {tick}, held '
+                                f'by agent {int(self.holder[k])}'
                                 + (' (already completed)' if self.completed[k] else ''))
             self.in_flight[k] = row
 
@@ -403,20 +438,22 @@ class _JobReplay:
         a, j = int(self.completions['agent'][row]), int(self.completions['id'][row])
         k = self.index.get(j)
         if k is None:
-            self.found.note('from_nowhere', f'job {j}: completed by agent {a} at tick {tick}, '
-                            'but it never arrived')
+            self.found.note('from_nowhere', f'job {job_name(j)}: completed by agent {a} at '
+                            f'tick {tick}, but it never arrived')
             return
         if self.holder[k] != a or self.in_flight[k] >= 0:
             self._accept_early(j, a)
         self.completed[k] += 1
         if self.completed[k] > 1:
-            self.found.note('double_completion', f'job {j}: completed again by agent {a} at '
-                            f'tick {tick} (first by agent {int(self.completed_by[k])} at tick '
-                            f'{int(self.completed_tick[k])})')
+            if j & REAL_BIT:  # a real job run again (at least once): results count by key
+                return
+            self.found.note('double_completion', f'job {job_name(j)}: completed again by '
+                            f'agent {a} at tick {tick} (first by agent '
+                            f'{int(self.completed_by[k])} at tick {int(self.completed_tick[k])})')
             return
         if self.holder[k] != a or self.in_flight[k] >= 0:
-            self.found.note('wrong_agent', f'job {j}: completed by agent {a} at tick {tick}, '
-                            f'but held by agent {int(self.holder[k])}'
+            self.found.note('wrong_agent', f'job {job_name(j)}: completed by agent {a} at '
+                            f'tick {tick}, but held by agent {int(self.holder[k])}'
                             + (' (in flight)' if self.in_flight[k] >= 0 else ''))
         self.completed_by[k], self.completed_tick[k] = a, tick
 
@@ -449,11 +486,55 @@ class _JobReplay:
 def _duplicate_ids(jid: np.ndarray, max_listed: int) -> list[str]:
     """Problems: job ids that arrived more than once (they must be unique)."""
     uid, cnt = np.unique(jid, return_counts=True)
-    return [f'job {int(j)}: arrived {int(cnt[uid == j][0])} times'
+    return [f'job {job_name(j)}: arrived {int(cnt[uid == j][0])} times'
             for j in uid[cnt > 1][:max_listed]]
 
 
-def _job_ledger(run: Run, max_listed: int) -> JobLedger:
+def _running_end(run: Run, replay: _JobReplay) -> np.ndarray:
+    """Per job: a real job running at the end: started more often than requeued, last
+    started by the agent that holds it, not in flight nor completed. (A restarted agent puts
+    the jobs that were running back in its queue without a requeued record; one that moved
+    since is not running.)"""
+    out = np.zeros(len(replay.completed), dtype=bool)
+    if run.real is None:
+        return out
+    count: dict[int, int] = {}
+    last: dict[int, int] = {}  # job -> the agent of its last start
+    S = run.real.started
+    for r in np.argsort(S['stamp_ns'], kind='stable').tolist():
+        j = int(S['id'][r])
+        count[j] = count.get(j, 0) + 1
+        last[j] = int(S['agent'][r])
+    for j in run.real.requeued['id'].tolist():
+        count[j] = count.get(j, 0) - 1
+    for j, c in count.items():
+        k = replay.index.get(j)
+        if (k is not None and c > 0 and not replay.completed[k] and replay.in_flight[k] < 0
+                and last.get(j) == replay.holder[k]):
+            out[k] = True
+    return out
+
+
+def _running_at(real: RealRecords, C: dict[str, np.ndarray], agent: int, stamp: int) -> int:
+    """Real jobs running at ``agent`` before ``stamp`` (ns, its own clock): those whose last
+    event there (started, requeued, completed) is a start."""
+    parts = [(kind, rec['id'][sel], rec['stamp_ns'][sel]) for kind, rec in
+             ((0, real.started), (1, real.requeued))
+             for sel in [(rec['agent'] == agent) & (rec['stamp_ns'] < stamp)]]
+    sel = (C['agent'] == agent) & (C['stamp_ns'] < stamp) & real_ids(C['id'])
+    parts.append((2, C['id'][sel], C['stamp_ns'][sel]))
+    ids = np.concatenate([p[1] for p in parts])
+    if not len(ids):
+        return 0
+    stamps = np.concatenate([p[2] for p in parts])
+    kinds = np.concatenate([np.full(len(p[1]), p[0]) for p in parts])
+    order = np.lexsort((kinds, stamps, ids))
+    ids = ids[order]
+    last = np.r_[ids[1:] != ids[:-1], True]
+    return int(np.sum(kinds[order][last] == 0))
+
+
+def _job_ledger(run: Run, max_listed: int) -> tuple[JobLedger, _JobReplay]:
     jobs = run.arrived_jobs
     problems = _duplicate_ids(jobs['id'], max_listed)
     tr = _Transfers(run)
@@ -462,6 +543,7 @@ def _job_ledger(run: Run, max_listed: int) -> JobLedger:
     replay = _JobReplay(run, jobs, tr, found)
     replay.replay()
     refused = replay.return_refused()
+    replay.running_end = _running_end(run, replay)
     # per agent: reconstructed against the last LoadStamped
     per_agent = _cross_check(run, jobs, tr)
     gaps = _missing_messages(run, tr.acks)
@@ -496,7 +578,7 @@ def _job_ledger(run: Run, max_listed: int) -> JobLedger:
                             'acked': int(len(np.unique(run.arrival_acks['batch_id']))),
                             'unacked': int(len(np.setdiff1d(run.arrivals['batch_id'],
                                                             run.arrival_acks['batch_id'])))},
-    }
+    }, replay
 
 
 def _check_last_reports(run: Run, jobs: ArrivedJobs, replay: _JobReplay,
@@ -521,12 +603,17 @@ def _check_last_reports(run: Run, jobs: ArrivedJobs, replay: _JobReplay,
     for a in checked:
         _lost_jobs(a, jobs, replay, why)
     for a in checked:
-        rep = a['reported_queued']
-        extra = rep - a['reconstructed_queued'] if rep is not None else 0
+        rep, waiting, running = a['reported_queued'], a['reconstructed_queued'], \
+            a.get('running', 0)
+        extra = rep - waiting - running if rep is not None else 0
         if extra > 0:
             replay.found.note('from_nowhere', f'agent {a["agent"]}: reports {rep} jobs queued '
                               f'at tick {a["tick"]}, the bag accounts for '
-                              f'{a["reconstructed_queued"]} ({extra} from nowhere)')
+                              f'{waiting + running} ({extra} from nowhere)')
+        elif rep is not None and waiting < rep < waiting + running:
+            problems.append(f'agent {a["agent"]}: reports {rep} jobs queued at tick '
+                            f'{a["tick"]}, the bag gives {waiting} waiting and {running} '
+                            'running (neither the waiting nor all of them)')
     for a in checked:
         if not a['pending_ok']:
             problems.append(f'agent {a["agent"]}: reports {a["reported_pending"]} transfers '
@@ -544,11 +631,13 @@ def _lost_jobs(a: AgentCheck, jobs: ArrivedJobs, replay: _JobReplay, why: str) -
     short = a['reconstructed_queued'] - rep
     if short <= 0:
         return
-    cand = np.flatnonzero(replay.queued_end & (replay.holder == a['agent']))
+    cand = np.flatnonzero(replay.queued_end & ~replay.running_end
+                          & (replay.holder == a['agent']))
     cand = cand[np.argsort(jobs['tick'][cand], kind='stable')][:short]
     for k in cand.tolist():
+        replay.lost[k] = True
         replay.found.note(
-            'lost', f'job {int(jobs["id"][k])}: arrived at agent {int(jobs["agent"][k])} at '
+            'lost', f'job {job_name(jobs["id"][k])}: arrived at agent {int(jobs["agent"][k])} at '
             f'tick {int(jobs["tick"][k])}, held by agent {a["agent"]}, neither completed nor in '
             f'flight nor in its queue (agent {a["agent"]} reports {rep} jobs queued, the bag '
             f'gives {a["reconstructed_queued"]}){why}')
@@ -612,23 +701,31 @@ def _cross_check(run: Run, jobs: ArrivedJobs, tr: _Transfers) -> list[AgentCheck
     for i in range(run.n):
         t = int(last[i])
         if t < 0:
-            out.append({'agent': i, 'tick': None, 'reported_queued': None,
-                        'reconstructed_queued': 0, 'reported_pending': None,
-                        'pending_low': 0, 'pending_high': 0, 'pending_ok': True, 'ok': False})
+            none: AgentCheck = {'agent': i, 'tick': None, 'reported_queued': None,
+                                'reconstructed_queued': 0, 'reported_pending': None,
+                                'pending_low': 0, 'pending_high': 0, 'pending_ok': True,
+                                'ok': False}
+            if run.real is not None:
+                none['running'] = 0
+            out.append(none)
             continue
         stamp = int(run.stamp_ns[t, i])
         taken = _jobs_taken_in(run, jobs, tr, (batch_size, batch_row), i, t, stamp)
         left, low, high = _jobs_sent_out(run, tr, i, t, stamp)
-        q = taken - left
+        running = _running_at(run.real, run.completions, i, stamp) if run.real else 0
+        q = taken - left - running
         rq = run.loads['jobs_queued'][t, i]
         rp = run.loads['transfers_pending'][t, i]
         rep_q = int(rq) if not math.isnan(rq) else None
         rep_p = int(rp) if not math.isnan(rp) else None
         pend_ok = rep_p is None or low <= rep_p <= high
-        out.append({'agent': i, 'tick': t, 'reported_queued': rep_q,
-                    'reconstructed_queued': int(q), 'reported_pending': rep_p,
-                    'pending_low': int(low), 'pending_high': int(high),
-                    'pending_ok': bool(pend_ok), 'ok': bool(rep_q == q and pend_ok)})
+        check: AgentCheck = {
+            'agent': i, 'tick': t, 'reported_queued': rep_q, 'reconstructed_queued': int(q),
+            'reported_pending': rep_p, 'pending_low': int(low), 'pending_high': int(high),
+            'pending_ok': bool(pend_ok), 'ok': bool(rep_q in (q, q + running) and pend_ok)}
+        if run.real is not None:
+            check['running'] = running
+        out.append(check)
     return out
 
 
@@ -640,6 +737,7 @@ def _jobs_taken_in(run: Run, jobs: ArrivedJobs, tr: _Transfers,
     A, arr_acks, first = run.arrivals, run.arrival_acks, tr.acks
     batch_size, batch_row = batches
     q = int(np.sum(jobs['initial'] & (jobs['agent'] == i)))
+    q += _submitted_before(run, i, stamp)  # real jobs it accepted
     # arrival batches applied before the LoadStamped (first ack of each batch)
     sel = (arr_acks['agent'] == i) & (arr_acks['stamp_ns'] < stamp)
     for b in np.unique(arr_acks['batch_id'][sel]).tolist():
@@ -682,7 +780,10 @@ def _jobs_sent_out(run: Run, tr: _Transfers, i: int, t: int,
             else:
                 acked_after.add(r)
     C = run.completions
-    left += int(np.sum((C['agent'] == i) & (C['tick'] < t)))
+    done = (C['agent'] == i) & (C['tick'] < t)
+    real = real_ids(C['id'])
+    left += int(np.sum(done & ~real))
+    left += int(len(np.unique(C['id'][done & real])))  # a real job run again: once
     unacked = len(sent) - len(acked_before) - len(acked_after)
     low = unacked + len(acked_after)
     high = low + len(acked_before)

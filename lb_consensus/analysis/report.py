@@ -25,6 +25,11 @@ With the simulator's ensemble (``result['twin']``, ``analysis.twin``) also:
 - the report's section "Averaged model vs simulator ensemble vs DDS": T(eps) three ways,
   the floor, the band coverage (ticks 0-100 and the whole run) and which predictions apply.
 
+A bag with real jobs (``result['real_jobs']``, ``analysis.realjobs``) also has the section
+"Real jobs" (every accepted copy ended, waiting, running or in transfer; each key's result
+counted once; duplicates; sojourn, makespan; a table per agent) and ``real_jobs`` in
+numbers.json.
+
 ``write_comparison(a, b, out)`` puts two runs side by side (overlaid plots and a table).
 ``write_ensemble_report(ens, out, reports)`` writes the report of an ensemble of runs
 (``summary.analyse_ensemble``): report.md/html, numbers.json (``EnsembleNumbers``) and the
@@ -38,7 +43,7 @@ import html
 import json
 import math
 from pathlib import Path
-from typing import Any, Literal, Mapping, Sequence, TypedDict
+from typing import Any, Literal, Mapping, NotRequired, Sequence, TypedDict
 
 import numpy as np
 
@@ -47,6 +52,7 @@ from lb_consensus.analysis.compare import Comparison
 from lb_consensus.analysis.estimates import Estimates
 from lb_consensus.analysis.ledger import FINDINGS, JobLedger, WorkLedger
 from lb_consensus.analysis.metrics import Metrics
+from lb_consensus.analysis.realjobs import AGENT_HEAD, agent_rows, real_jobs_lines, RealJobs
 from lb_consensus.analysis.run import Tuning
 from lb_consensus.analysis.segments import Segment
 from lb_consensus.analysis.summary import (AnalysisResult, EnsembleResult, segment_label,
@@ -56,12 +62,14 @@ from lb_consensus.core.ensemble import SimBands
 
 __all__ = ['EnsembleNumbers', 'Numbers', 'NumbersMetrics', 'RunSummary', 'TableRow',
            'ensemble_numbers', 'numbers', 'run_summary', 'write_report', 'write_comparison',
-           'write_ensemble_report', 'to_json', 'PLOTS', 'TWIN_PLOTS', 'TWIN_SECTION']
+           'write_ensemble_report', 'to_json', 'PLOTS', 'TWIN_PLOTS', 'TWIN_SECTION',
+           'REAL_JOBS_SECTION', 'real_jobs_section']
 
 PLOTS = ('trajectories.png', 'averaged.png', 'err.png', 'max_dev.png', 'queues.png',
          'delays.png')
 TWIN_PLOTS = ('twin_agents.png', 'twin_err.png')  # with the simulator's ensemble
 TWIN_SECTION = 'Averaged model vs simulator ensemble vs DDS'
+REAL_JOBS_SECTION = 'Real jobs'  # a bag with real jobs
 _ARRAY_KEYS = {'series', 'trajectory', 'values', 'values_ms', 'theory',
                'disagreement_series', 'bands', 'sim_sq_norm_series',
                'averaged_sq_norm_series'}
@@ -127,8 +135,8 @@ class NumbersMetrics(TypedDict):
 class Numbers(TypedDict):
     """Every number of the analysis (numbers.json, ``lb-analyze --json``).
 
-    ``ledger``, ``estimates``, ``compare`` and ``segments`` are the JSON of the
-    AnalysisResult's parts
+    ``ledger``, ``estimates``, ``compare``, ``segments`` and ``real_jobs`` (a bag with
+    real jobs only) are the JSON of the AnalysisResult's parts
     (:func:`to_json`: arrays and the theory report dropped, non-finite floats None).
     """
 
@@ -140,6 +148,7 @@ class Numbers(TypedDict):
     compare: dict[str, Any]
     segments: list[dict[str, Any]]  # AnalysisResult segments as JSON (one without tunings)
     twin: dict[str, Any]  # AnalysisResult twin as JSON (Twin, or {'skipped': why})
+    real_jobs: NotRequired[dict[str, Any]]  # AnalysisResult real_jobs (a bag with real jobs)
 
 
 class EnsembleNumbers(TypedDict):
@@ -178,6 +187,8 @@ def numbers(result: AnalysisResult) -> Numbers:
         'compare': result['compare'], 'segments': result['segments'],
         'twin': result['twin'],
     })
+    if 'real_jobs' in result:
+        out['real_jobs'] = to_json(result['real_jobs'])
     return out
 
 
@@ -418,6 +429,8 @@ def _sections(result: AnalysisResult) -> list[tuple[str, str]]:
         secs.append(('Job ledger', _job_ledger_section(led, result['metrics'])))
     else:
         secs.append(('Work ledger (fluid mode)', _work_ledger_section(led)))
+    if 'real_jobs' in result:
+        secs.append((REAL_JOBS_SECTION, real_jobs_section(result['real_jobs'])))
     secs.append(('Segments (run-wide parameter changes)',
                  _segments_section(result['segments'], result['compare']['eps'])))
     secs.append(('Estimates from the bag', _estimates_section(result['estimates'])))
@@ -462,6 +475,12 @@ def _job_ledger_section(led: JobLedger, met: Metrics) -> str:
                     f'completed jobs: mean {so["mean"]:.1f}, median {so["median"]:.1f}, '
                     f'p95 {so["p95"]:.1f}, max {so["max"]:.0f} ticks')
     return '\n'.join(body)
+
+
+def real_jobs_section(rj: RealJobs) -> str:
+    """The real jobs' section: where every accepted copy is, the results counted per key."""
+    return '\n'.join(real_jobs_lines(rj)) + '\n\nPer agent:\n\n' + _md_table(
+        agent_rows(rj), AGENT_HEAD)
 
 
 def _work_ledger_section(led: WorkLedger) -> str:

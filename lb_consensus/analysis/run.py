@@ -6,6 +6,15 @@ sorted by ``from_tick``) and the ``NodeParameters`` of ``lb/parameters``
 (``Run.parameters``: node -> the newest parameters file text; ``Run.initial_parameters``:
 the first). A bag without these topics (recorded before they existed) has none of them and
 loads exactly as before.
+
+Real jobs (submitted by clients, run by workers; ``lb_consensus.core.realjobs``): the
+accepted copies of ``lb/agent_<i>/submitted`` (JobArrivals) enter ``Run.arrived_jobs`` as
+arrivals do (no ArrivalAck: the agent's acceptance applies them); the id lists of
+``lb/agent_<i>/started`` and ``lb/agent_<i>/requeued`` (JobsCompleted-typed: they are not
+completions) and the JobResults of ``lb/results`` are kept in ``Run.real``
+(:class:`RealRecords`; None for a bag without any message on these topics). A real job's id
+has ``realjobs.REAL_BIT`` set (:func:`real_ids` tells them apart); ids are int64 here (a
+uint64 id beyond it, which no agent makes, wraps; :func:`job_name` prints it as sent).
 """
 
 
@@ -23,10 +32,11 @@ import yaml
 
 from lb_consensus import bags
 from lb_consensus.core import workload
+from lb_consensus.core.realjobs import REAL_BIT
 from lb_consensus.core.scenario import MODES, parse_scenario, Scenario, ScenarioError
 
-__all__ = ['AnalysisError', 'ArrivedJobs', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES', 'Tuning',
-           'load_run']
+__all__ = ['AnalysisError', 'ArrivedJobs', 'Run', 'LOAD_FIELDS', 'MIN_LINK_SAMPLES',
+           'RealRecords', 'Tuning', 'job_name', 'load_run', 'real_ids']
 
 PKG = bags.INTERFACE_PACKAGE + '/msg/'
 
@@ -41,6 +51,25 @@ MIN_LINK_SAMPLES = 20
 
 class AnalysisError(Exception):
     """A bag cannot be analysed; the message is one line naming the bag and what is missing."""
+
+
+_U64 = (1 << 64) - 1
+
+
+def _i64(v: int) -> int:
+    """A uint64 id as the int64 the run's arrays hold (one beyond 2^63 - 1 wraps)."""
+    v = int(v)
+    return v - (1 << 64) if v >= 1 << 63 else v
+
+
+def job_name(job: int) -> str:
+    """A job id as the agents and lb-submit print it (the uint64)."""
+    return str(int(job) & _U64)
+
+
+def real_ids(ids: np.ndarray) -> np.ndarray:
+    """Per job id (int64 array): a real job's (``realjobs.REAL_BIT`` set)."""
+    return (np.asarray(ids, dtype=np.int64) & REAL_BIT) != 0
 
 
 # -- the run --------------------------------------------------------------------------------
@@ -67,6 +96,29 @@ class Tuning(TypedDict):
     fault_duplicate: float | None  # the new injected duplication probability; None: unchanged
     requested_by: str  # who asked (a parameter client's node, or 'run_coordinator')
     stamp_ns: int  # its header.stamp (ns)
+
+
+@dataclass
+class RealRecords:
+    """The real jobs' messages of a bag; job ids as int64.
+
+    ``submitted``: per accepted copy (the first message of each (agent, batch_id)): agent,
+    batch_id, tick, stamp_ns (the acceptance: the job's submitted stamp), id, complexity,
+    attempts; ``keys`` the client keys by row. ``started`` / ``requeued``: agent, tick, id,
+    stamp_ns per job id of each message (a copy the recorder got twice is kept once).
+    ``results``: per execution's JobResult (its copies once): id, agent, status, attempts,
+    exit_code, stamp_ns, submitted_ns, started_ns, finished_ns, cost, measured_cost,
+    output_bytes; ``result_keys``, ``workers``, ``reasons`` by row.
+    """
+
+    submitted: dict[str, np.ndarray]
+    keys: list[str]
+    started: dict[str, np.ndarray]
+    requeued: dict[str, np.ndarray]
+    results: dict[str, np.ndarray]
+    result_keys: list[str]
+    workers: list[str]
+    reasons: list[str]
 
 
 @dataclass
@@ -104,6 +156,7 @@ class Run:
     tunings: tuple[Tuning, ...] = ()  # the RunTunings, by from_tick then sequence
     parameters: dict[str, str] = field(default_factory=dict)  # node -> newest parameters_yaml
     initial_parameters: dict[str, str] = field(default_factory=dict)  # node -> the first one
+    real: RealRecords | None = None  # the real jobs' messages (None: the bag has none)
 
     @property
     def missing_ticks(self) -> int:
@@ -207,7 +260,7 @@ def load_run(path: str | Path) -> Run:
         control_count=dec.control_count, message_count=dec.count,
         topics={t: i.count for t, i in lb_topics.items()}, warnings=warnings, reindexed=note,
         tunings=_tunings(dec, T, warnings), parameters=dict(dec.parameters),
-        initial_parameters=dict(dec.initial_parameters))
+        initial_parameters=dict(dec.initial_parameters), real=dec.real_records())
 
 
 def _bag_info(path: Path) -> bags.BagInfo:
@@ -297,14 +350,33 @@ class _Decoder:
         self._load_append = [self.loads[f].append for f in LOAD_FIELDS]
         self._seen_batches: set[int] = set()
         self._seen_topo: set[int] = set()  # every host's topology manager draws the same links
-        self._seen_done: set[tuple[int, int]] = set()  # a restarted agent resends completions
+        # a restarted agent resends its last completions: (agent, tick, the ids' digest); a
+        # real job ends as its result arrives, so one agent may send several in one tick
+        self._seen_done: set[tuple[int, int, int]] = set()
         self._seen_transfers: dict[tuple[int, int], int] = {}
+        # real jobs: accepted copies, started / requeued ids, results (RealRecords)
+        self.submitted = _arrays({'agent': 'q', 'batch_id': 'q', 'tick': 'q', 'stamp_ns': 'q',
+                                  'id': 'q', 'complexity': 'd', 'attempts': 'q'})
+        self.submitted_keys: list[str] = []
+        self.started = _arrays({'agent': 'q', 'tick': 'q', 'id': 'q', 'stamp_ns': 'q'})
+        self.requeued = _arrays({'agent': 'q', 'tick': 'q', 'id': 'q', 'stamp_ns': 'q'})
+        self.results = _arrays({'id': 'q', 'agent': 'q', 'status': 'q', 'attempts': 'q',
+                                'exit_code': 'q', 'stamp_ns': 'q', 'submitted_ns': 'q',
+                                'started_ns': 'q', 'finished_ns': 'q', 'cost': 'd',
+                                'measured_cost': 'd', 'output_bytes': 'q'})
+        self.result_text: dict[str, list[str]] = {'key': [], 'worker': [], 'reason': []}
+        self.real_messages = 0  # messages on the real jobs' topics (copies included)
+        self._seen_submitted: set[tuple[int, int]] = set()  # (agent, batch_id)
+        self._seen_real: set[tuple[int, int, int, int]] = set()  # (started?, agent, tick, ids)
+        self._seen_results: set[tuple[int, int, int, int]] = set()  # id, agent, attempts,
+        # status: one execution's result
 
     def read(self, path: Path, kinds: dict[str, str]) -> None:
         """Every message of the topics ``kinds`` (topic -> message kind) through its decoder."""
+        decoders = {topic: _decoder_of(topic, kind) for topic, kind in kinds.items()}
         for item in bags.iter_messages(path, topics=list(kinds)):
             self.count += 1
-            decode = _DECODERS.get(kinds[item.topic])
+            decode = decoders[item.topic]
             if decode is not None:
                 decode(self, item.msg, item.timestamp)
 
@@ -348,11 +420,12 @@ class _Decoder:
         topo['dst'].extend(np.asarray(m.target_agents, dtype=np.int64).tolist())
 
     def jobs_completed(self, m: Any, timestamp: int) -> None:
-        if (m.agent_id, m.tick) in self._seen_done:
+        key = (int(m.agent_id), int(m.tick), _digest(m.job_ids))
+        if key in self._seen_done:
             return
-        self._seen_done.add((int(m.agent_id), int(m.tick)))
+        self._seen_done.add(key)
         done = self.completions
-        ids = np.asarray(m.job_ids, dtype=np.int64).tolist()
+        ids = np.asarray(m.job_ids, dtype=np.uint64).astype(np.int64).tolist()
         k = len(ids)
         done['agent'].extend([m.agent_id] * k)
         done['tick'].extend([m.tick] * k)
@@ -375,7 +448,7 @@ class _Decoder:
         tr['copies'].append(1)
         for j in m.jobs:
             tr_j['transfer'].append(row)
-            tr_j['id'].append(j.id)
+            tr_j['id'].append(_i64(j.id))
             tr_j['complexity'].append(j.complexity)
 
     def transfer_ack(self, m: Any, timestamp: int) -> None:
@@ -396,7 +469,7 @@ class _Decoder:
         arr_b['tick'].append(m.tick)
         for j in m.jobs:
             arr_j['batch'].append(row)
-            arr_j['id'].append(j.id)
+            arr_j['id'].append(_i64(j.id))
             arr_j['complexity'].append(j.complexity)
             arr_j['arrival_tick'].append(j.arrival_tick)
 
@@ -405,6 +478,75 @@ class _Decoder:
                         ('tick', m.tick), ('stamp_ns', _stamp(m.header)),
                         ('job_count', m.job_count)):
             self.arrival_acks[name].append(v)
+
+    def job_submitted(self, m: Any, timestamp: int) -> None:
+        """A JobArrivals on lb/agent_<i>/submitted: the copies agent i accepted."""
+        self.real_messages += 1
+        key = (int(m.target_agent), int(m.batch_id))
+        if key in self._seen_submitted:
+            return
+        self._seen_submitted.add(key)
+        sub, stamp = self.submitted, _stamp(m.header)
+        for j in m.jobs:
+            for name, v in (('agent', m.target_agent), ('batch_id', m.batch_id),
+                            ('tick', m.tick), ('stamp_ns', stamp), ('id', _i64(j.id)),
+                            ('complexity', j.complexity), ('attempts', j.attempts)):
+                sub[name].append(v)
+            self.submitted_keys.append(str(j.key))
+
+    def _id_list(self, m: Any, started: bool) -> None:
+        self.real_messages += 1
+        key = (int(started), int(m.agent_id), int(m.tick), _digest(m.job_ids))
+        if key in self._seen_real:
+            return
+        self._seen_real.add(key)
+        out = self.started if started else self.requeued
+        ids = np.asarray(m.job_ids, dtype=np.uint64).astype(np.int64).tolist()
+        k = len(ids)
+        out['agent'].extend([m.agent_id] * k)
+        out['tick'].extend([m.tick] * k)
+        out['id'].extend(ids)
+        out['stamp_ns'].extend([_stamp(m.header)] * k)
+
+    def job_started(self, m: Any, timestamp: int) -> None:
+        """A JobsCompleted on lb/agent_<i>/started: jobs dispatched to the worker."""
+        self._id_list(m, True)
+
+    def job_requeued(self, m: Any, timestamp: int) -> None:
+        """A JobsCompleted on lb/agent_<i>/requeued: running jobs back to the queue."""
+        self._id_list(m, False)
+
+    def job_result(self, m: Any, timestamp: int) -> None:
+        """A JobResult (lb/results). One execution's result is kept once: a copy the recorder
+        got twice, or the one a restarted agent publishes again from its journal's outbox
+        (restamped), has the same job, agent, attempts and status; an execution run again
+        has one more attempt."""
+        self.real_messages += 1
+        key = (_i64(m.job_id), int(m.agent_id), int(m.attempts), int(m.status))
+        if key in self._seen_results:
+            return
+        self._seen_results.add(key)
+        for name, v in (('id', key[0]), ('agent', m.agent_id), ('status', m.status),
+                        ('attempts', m.attempts), ('exit_code', m.exit_code),
+                        ('stamp_ns', _stamp(m.header)),
+                        ('submitted_ns', _time_ns(m.submitted)),
+                        ('started_ns', _time_ns(m.started)),
+                        ('finished_ns', _time_ns(m.finished)),
+                        ('cost', m.cost), ('measured_cost', m.measured_cost),
+                        ('output_bytes', _i64(m.output_bytes))):
+            self.results[name].append(v)
+        for name, text in (('key', m.key), ('worker', m.worker), ('reason', m.reason)):
+            self.result_text[name].append(str(text))
+
+    def real_records(self) -> RealRecords | None:
+        """The real jobs' messages (None: the bag holds none)."""
+        if not self.real_messages:
+            return None
+        return RealRecords(submitted=_np(self.submitted), keys=self.submitted_keys,
+                           started=_np(self.started), requeued=_np(self.requeued),
+                           results=_np(self.results), result_keys=self.result_text['key'],
+                           workers=self.result_text['worker'],
+                           reasons=self.result_text['reason'])
 
     def run_tuning(self, m: Any, timestamp: int) -> None:
         seq = int(m.sequence)
@@ -442,7 +584,33 @@ _DECODERS: dict[str, Callable[[_Decoder, Any, int], None]] = {
     'RunControl': _Decoder.run_control,
     'RunTuning': _Decoder.run_tuning,
     'NodeParameters': _Decoder.node_parameters,
+    'JobResult': _Decoder.job_result,
 }
+
+
+# the real jobs' topics whose kind other topics share, by (kind, the topic's last name):
+# the copies an agent accepted, and the ids it dispatched / put back (not completions)
+_TOPIC_DECODERS: dict[tuple[str, str], Callable[[_Decoder, Any, int], None]] = {
+    ('JobArrivals', 'submitted'): _Decoder.job_submitted,
+    ('JobsCompleted', 'started'): _Decoder.job_started,
+    ('JobsCompleted', 'requeued'): _Decoder.job_requeued,
+}
+
+
+def _decoder_of(topic: str, kind: str) -> Callable[[_Decoder, Any, int], None] | None:
+    """The decoder of a topic's messages: by the topic for the real jobs' id topics, else by
+    its message kind (None: counted only)."""
+    last = topic.rstrip('/').rsplit('/', 1)[-1]
+    return _TOPIC_DECODERS.get((kind, last)) or _DECODERS.get(kind)
+
+
+def _digest(ids: Any) -> int:
+    """A hash of a uint64 id list (the same list, the same number)."""
+    return hash(np.asarray(ids, dtype=np.uint64).tobytes())
+
+
+def _time_ns(t: Any) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
 
 
 def _read_messages(path: Path, kinds: dict[str, str]) -> _Decoder:
@@ -663,6 +831,9 @@ def _arrived_jobs(run: Run) -> ArrivedJobs:
             todo = np.flatnonzero(mine & ~(applied | seen) & (A['tick'] <= last[i]))
             todo = todo[np.argsort(A['tick'][todo], kind='stable')]
             cum = np.cumsum(size[todo])
+            # the agents count the real jobs they accept as arrived too
+            real = _submitted_before(run, i, int(run.stamp_ns[last[i], i]))
+            extra = extra - real if real and extra - real in cum else extra
             if extra > 0 and extra in cum:
                 seen[todo[:int(np.searchsorted(cum, extra)) + 1]] = True
         inferred = np.flatnonzero(seen & ~applied)  # rows of A
@@ -673,6 +844,12 @@ def _arrived_jobs(run: Run) -> ArrivedJobs:
         agent.append(A['target'][rows][use])
         comp.append(A['job_complexity'][use])
         tick.append(A['job_arrival_tick'][use])
+    if run.real is not None:  # real jobs: accepted (and so applied) by the agent
+        sub = run.real.submitted
+        ids.append(sub['id'])
+        agent.append(sub['agent'])
+        comp.append(sub['complexity'])
+        tick.append(sub['tick'])
 
     def cat(xs: list[np.ndarray], dt: type) -> np.ndarray:
         return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dtype=dt)
@@ -683,6 +860,14 @@ def _arrived_jobs(run: Run) -> ArrivedJobs:
     return {'id': _frozen(cat(ids, np.int64)), 'agent': _frozen(cat(agent, np.int64)),
             'complexity': _frozen(cat(comp, np.float64)), 'tick': _frozen(cat(tick, np.int64)),
             'acks_inferred': _frozen(inferred), 'initial': _frozen(initial)}
+
+
+def _submitted_before(run: Run, agent: int, stamp: int) -> int:
+    """Real jobs agent ``agent`` accepted before ``stamp`` (ns, its own clock)."""
+    if run.real is None:
+        return 0
+    sub = run.real.submitted
+    return int(np.sum((sub['agent'] == agent) & (sub['stamp_ns'] < stamp)))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

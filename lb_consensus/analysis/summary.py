@@ -1,7 +1,8 @@
 """The whole analysis of a run (or of an ensemble of runs), and its rows for the report.
 
 ``analyse_run(run, eps, sim_replicas=None)``: the run's metrics, ledger, estimates, the
-comparison with the averaged models, its segments and ``twin``: the run against the
+comparison with the averaged models, its segments, its real jobs (``real_jobs``, only for a
+bag with real jobs: ``analysis.realjobs``) and ``twin``: the run against the
 simulator's ensemble of its scenario (``analysis.twin``; ``sim_replicas`` None: the default
 number of replicas, 0: off). ``analyse_ensemble(runs, eps, sim_replicas)``: runs of one
 scenario (other seeds) each analysed so, against one simulator ensemble, and the ensemble
@@ -12,14 +13,15 @@ of them against it.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal, Sequence, TypedDict
+from typing import Any, Literal, NotRequired, Sequence, TypedDict
 
 import numpy as np
 
 from lb_consensus.analysis.compare import Comparison, compare_theory
 from lb_consensus.analysis.estimates import Estimates, estimates
-from lb_consensus.analysis.ledger import Ledger, ledger
+from lb_consensus.analysis.ledger import Ledger, ledger_states
 from lb_consensus.analysis.metrics import Metrics, metrics
+from lb_consensus.analysis.realjobs import real_jobs, RealJobs
 from lb_consensus.analysis.run import Run
 from lb_consensus.analysis.segments import Segment, SegmentModel, segments
 from lb_consensus.analysis import twin as twin_
@@ -42,6 +44,7 @@ class AnalysisResult(TypedDict):
     compare: Comparison  # the run against the averaged models and the paper's T(eps)
     segments: list[Segment]  # the run split at its RunTunings (one segment without any)
     twin: Twin | TwinSkipped  # the run against the simulator's ensemble (analysis.twin)
+    real_jobs: NotRequired[RealJobs]  # a bag with real jobs (analysis.realjobs): their section
 
 
 class EnsembleResult(TypedDict):
@@ -85,12 +88,16 @@ def analyse_ensemble(runs: Sequence[Run], eps: tuple[float, ...] = (0.1, 1.0), *
 
 def _analyse(run: Run, eps: tuple[float, ...]) -> AnalysisResult:
     met = metrics(run)
-    led = ledger(run)
+    led, states = ledger_states(run)
     est = estimates(run)
     cmp = compare_theory(run, met, est, eps)
-    return {'run': run, 'metrics': met, 'ledger': led, 'estimates': est, 'compare': cmp,
-            'segments': segments(run, met, eps),
-            'twin': {'skipped': 'not compared yet'}}
+    result: AnalysisResult = {
+        'run': run, 'metrics': met, 'ledger': led, 'estimates': est, 'compare': cmp,
+        'segments': segments(run, met, eps), 'twin': {'skipped': 'not compared yet'}}
+    rj = real_jobs(run, states)
+    if rj is not None:
+        result['real_jobs'] = rj
+    return result
 
 
 def _item(result: AnalysisResult) -> TwinRun:
@@ -179,6 +186,15 @@ def summary_rows(result: AnalysisResult) -> list[tuple[str, str, str]]:
     else:
         rows.append(('work created by the fluid protocol', '0 if conserving',
                      f'{led["created_work"]:.4g}'))
+    rj = result.get('real_jobs')
+    if rj is not None:
+        st = rj['status']
+        rows.append(('real jobs', 'balanced',
+                     ('balanced' if rj['balanced'] else 'NOT balanced')
+                     + f' ({rj["keys"]} keys: {rj["succeeded"]} succeeded, {rj["failed"]} '
+                     f'failed; {rj["copies"]} copies: {st["waiting"]} waiting, '
+                     f'{st["running"]} running, {st["in_transfer"]} in transfer, '
+                     f'{st["lost"]} lost; {rj["duplicates"]["results"]} duplicate results)'))
     rows.append(('makespan (ticks)', '-', _f(met['makespan'], 'd') if met['makespan']
                  is not None else f'not reached in {run.ticks} ticks'))
     rows.append(('inside the paper\'s assumptions', '-',

@@ -11,7 +11,10 @@ writable). Without ``--json`` it prints a short table of predicted against measu
 and the report's path; with ``--json`` the numbers go to stdout. A run whose parameters were
 changed during the run (RunTuning on ``lb/tuning``) is split at each change into segments,
 each against the averaged model of its own parameters (``segments`` in the JSON, a table in
-the report, a line per change on the trajectory plot; the table's ``segment k`` rows). Bad
+the report, a line per change on the trajectory plot; the table's ``segment k`` rows). A bag
+with real jobs (submitted with lb-submit) also prints their section after the table: every
+accepted copy ended, waiting, running or in transfer, each key's result counted once, the
+duplicates, sojourn and makespan, and a table per agent (``real_jobs`` in the JSON). Bad
 input (a missing, empty, foreign bag, a bag without scenario) is one line ``lb-analyze: ...``
 on stderr and exit status 2; a bag whose recorder was killed is reindexed with a warning.
 
@@ -44,6 +47,7 @@ from lb_consensus.cli.errors import command, Parser, UsageError
 
 if TYPE_CHECKING:
     from lb_consensus.analysis import AnalysisResult, Run
+    from lb_consensus.analysis.realjobs import RealJobs
 
 __all__ = ['main', 'default_out']
 
@@ -176,8 +180,19 @@ def _single(bag: Path, args: argparse.Namespace, eps: tuple[float, ...]) -> int:
         print(f'{run.path}: {run.scenario.name}, {run.mode} mode, {run.n} agents, '
               f'{run.ticks} ticks')
         _print_table(summary_rows(result), ('figure', 'predicted', 'measured'))
+        if 'real_jobs' in result:
+            _print_real_jobs(result['real_jobs'])
         print(f'report: {path}')
     return 0
+
+
+def _print_real_jobs(rj: RealJobs) -> None:
+    """The real jobs' section (a bag with real jobs) after the table."""
+    from lb_consensus.analysis.realjobs import AGENT_HEAD, agent_rows, real_jobs_lines
+    print('\nreal jobs:')
+    for line in real_jobs_lines(rj):
+        print('  ' + line.replace('**', ''))
+    _print_table(agent_rows(rj), AGENT_HEAD)
 
 
 def _pair(bag_a: Path, bag_b: Path, args: argparse.Namespace, eps: tuple[float, ...]) -> int:

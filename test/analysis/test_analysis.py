@@ -88,7 +88,8 @@ class Synth:
 
     def job(self, j: JobRecord):
         return self.t[PKG + 'Job'](id=j.id, complexity=j.complexity,
-                                   arrival_stamp=self.stamp(START_NS), arrival_tick=j.arrival_tick)
+                                   arrival_stamp=self.stamp(START_NS), arrival_tick=j.arrival_tick,
+                                   key='', attempts=0, payload=np.zeros(0, dtype=np.uint8))
 
     def load(self, i: int, t: int, q: float, p: float, **extra) -> None:
         fields = dict(agent_id=i, tick=t, queue_length=q, productivity=p, load=q / p,

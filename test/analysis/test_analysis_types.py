@@ -26,6 +26,7 @@ from lb_consensus.cli.analyze import main as cli
 
 import test_analysis
 from test_analysis import FLUID, START_NS, Synth, TICK_NS, write_jobs_run
+from test_realjobs_ledger import one_running
 
 # optional keys no run here produces: they need the theory to raise on the scenario
 RARE = {(ModelComparison, 'error'), (ModelComparison, 'theory_error')}
@@ -87,8 +88,9 @@ def results(tmp_path_factory) -> dict[str, AnalysisResult]:
         write_jobs_run(root / 'silent', ticks=12)
     _fluid_ring(root / 'ring')
     _fluid_bare(root / 'bare')
+    one_running(root / 'real')  # real jobs: ended, waiting and running at the end
     return {name: analysis.analyse_run(analysis.load_run(root / name), sim_replicas=20)
-            for name in ('jobs', 'lost', 'short', 'silent', 'ring', 'bare')}
+            for name in ('jobs', 'lost', 'short', 'silent', 'ring', 'bare', 'real')}
 
 
 # -- checking a value against its declared type -------------------------------------------
@@ -260,7 +262,10 @@ def test_numbers_is_the_json_of_the_typed_result(results):
         num = report.numbers(result)
         Checker().check(num, report.Numbers, f'{name}.numbers')
         # the parts: the TypedDicts' keys without the arrays and the theory report
-        for part in ('ledger', 'estimates', 'compare'):
+        for part in ('ledger', 'estimates', 'compare', 'real_jobs'):
+            if part not in result:  # real_jobs: only for a bag with real jobs
+                assert part not in num, (name, part)
+                continue
             typed = json.loads(json.dumps(report.to_json(result[part])))
             assert _json_shape(num[part]) == _json_shape(typed), (name, part)
         assert set(num['metrics']['final']) == set(analysis.FinalFigures.__annotations__)
@@ -274,7 +279,9 @@ def test_cli_json_has_the_numbers_keys(tmp_path, capsys, results):
     bag = results['ring']['run'].path
     assert cli([str(bag), '--out', str(tmp_path / 'out'), '--json']) == 0
     data = json.loads(capsys.readouterr().out)
-    assert set(data) == set(get_type_hints(report.Numbers)) | {'report'}
+    required, optional, _ = _fields(report.Numbers)
+    assert required | {'report'} <= set(data) <= required | optional | {'report'}
+    assert 'real_jobs' in optional and 'real_jobs' not in data  # a bag without real jobs
     assert _json_shape(data['run']) == _json_shape(report.numbers(results['ring'])['run'])
 
 
