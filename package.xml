@@ -13,6 +13,7 @@
   <depend>builtin_interfaces</depend>
   <depend>rcl_interfaces</depend>
   <depend>diagnostic_msgs</depend>
+  <depend>action_msgs</depend>
   <depend>lb_consensus_msgs</depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- ros2 launch lb_consensus lb.launch.py -->

@@ -19,7 +19,7 @@ NODE_EXECUTABLES = ['load_agent', 'topology_manager', 'job_source', 'bag_recorde
 # the console scripts that talk to DDS themselves (the launcher and the fault runner start runs)
 DDS_COMMANDS = {'launch', 'faults', 'param', 'top', 'live'}
 ROS_MODULES = ('rclpy', 'rcl_interfaces', 'lb_consensus_msgs', 'builtin_interfaces', 'std_msgs',
-               'diagnostic_msgs')
+               'diagnostic_msgs', 'action_msgs')
 
 
 def test_package_xml_is_format3_ament_python():
@@ -37,7 +37,7 @@ def test_package_xml_is_format3_ament_python():
 ROSDEP_KEYS = {
     'rclpy': 'rclpy', 'std_msgs': 'std_msgs', 'builtin_interfaces': 'builtin_interfaces',
     'rcl_interfaces': 'rcl_interfaces', 'lb_consensus_msgs': 'lb_consensus_msgs',
-    'diagnostic_msgs': 'diagnostic_msgs',
+    'diagnostic_msgs': 'diagnostic_msgs', 'action_msgs': 'action_msgs',
     'ament_index_python': 'ament_index_python', 'launch': 'launch',
     'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
     'ruamel': 'python3-ruamel.yaml', 'matplotlib': 'python3-matplotlib',

@@ -390,7 +390,9 @@ class _JobReplay:
             if kind == SEND:
                 self.send(row, tick)
             elif kind == ACCEPT:
-                if row not in self._accepted:
+                if self.tr.acks['accepted'][row] != 1:
+                    self.refuse(row)  # back to the sender now (it may send them again)
+                elif row not in self._accepted:
                     self.accept(row)
             else:
                 self.complete(row, tick)
@@ -424,6 +426,17 @@ class _JobReplay:
             k = self.index.get(j)
             if k is not None:
                 self.holder[k] = int(self.tr.sent['receiver'][r])
+                self.in_flight[k] = -1
+
+    def refuse(self, ack: int) -> None:
+        """A transfer refused (its first answer, none accepting): its jobs are the
+        sender's again."""
+        r = self.tr.row_of_ack(ack)
+        if r is None:
+            return
+        for j in self.tr.jobs_of.get(r, []):
+            k = self.index.get(j)
+            if k is not None and self.in_flight[k] == r:
                 self.in_flight[k] = -1
 
     def _accept_early(self, job: int, agent: int) -> None:

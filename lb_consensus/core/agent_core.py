@@ -715,6 +715,14 @@ class AgentCore:
             return 'ended'
         return self._requeue(record, self._tick_now)
 
+    def take_ended(self) -> list[EndedJob]:
+        """The real jobs ended since the last finish, now (after the run's last tick, when
+        no finish comes to report them)."""
+        ended, self._ended = self._ended, []
+        self.counters['jobs_completed'] += len(ended)
+        self.work['completed'] += sum(e.job.complexity for e in ended)
+        return ended
+
     def _requeue(self, job: JobRecord, tick: int) -> str:
         if job.attempts >= self.cfg.max_attempts:
             self._ended.append(EndedJob(job, 1, f'worker lost {job.attempts} times (at most '

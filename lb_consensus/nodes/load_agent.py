@@ -680,6 +680,22 @@ class LoadAgent(Node):
             return False
         return True
 
+    def report_ended(self, ended: list[EndedJob]) -> None:
+        """Jobs that ended after the last tick: commit (as that tick's outbox), then their
+        JobsCompleted and JobResults."""
+        t = max(self.tick, 0)
+        ids = [e.job.id for e in ended]
+        if self.journal is not None:
+            self._last_outbox = {'tick': t, 'completed': ids,
+                                 'results': [e.data() for e in ended]}
+            self._commit(t)
+        if self._pub_done is not None:
+            msg = JobsCompleted(agent_id=self.agent_id, tick=t, job_ids=ids)
+            msg.header.stamp = self.get_clock().now().to_msg()
+            self._pub_done.publish(msg)
+        if self.real is not None:
+            self.real.publish_results(ended)
+
     def commit_now(self) -> bool:
         """Commit between ticks (accepted submissions, before their answer leaves)."""
         return self._commit(max(self.tick, 0))

@@ -101,8 +101,8 @@ class RealJobs:
     # -- the worker -------------------------------------------------------------------------
 
     def dispatch(self) -> None:
-        """Send waiting jobs to the worker while it has free slots."""
-        if self.client is None or not self.client.server_is_ready():
+        """Send waiting jobs to the worker while it has free slots (not after the run)."""
+        if self.client is None or self.agent.done or not self.client.server_is_ready():
             return
         free = self.concurrency - len(self._in_flight)
         jobs = self.core.dispatch(free)
@@ -136,7 +136,7 @@ class RealJobs:
         outcomes = list(res.result.outcomes) if res is not None else []
         # aborted (a worker stopping: its jobs CANCELLED) or without an outcome: the
         # execution is lost, the job waits again
-        if not outcomes or (res.status == GoalStatus.STATUS_ABORTED and all(
+        if res is None or not outcomes or (res.status == GoalStatus.STATUS_ABORTED and all(
                 o.status == JobOutcome.CANCELLED for o in outcomes)):
             self._requeued(job, self.core.on_outcome(job, None))
         else:
@@ -145,7 +145,18 @@ class RealJobs:
                 JobRecord(job, 0.0, 0, 0), int(o.status), str(o.reason),
                 str(res.result.worker), int(o.exit_code), stamp_to_ns(o.started),
                 stamp_to_ns(o.finished), int(o.output_bytes)))
+        if self.agent.done:
+            self.report_late()
         self.dispatch()
+
+    def report_late(self) -> None:
+        """Results that came after the run's last tick: committed and reported now (there
+        is no finish to do it), as one JobsCompleted of the last tick."""
+        agent = self.agent
+        ended = self.core.take_ended()
+        if not ended:
+            return
+        agent.report_ended(ended)
 
     def _lost(self, job: int) -> None:
         self._in_flight.pop(job, None)
