@@ -436,7 +436,9 @@ class _Launch:
         from lb_consensus.cli.live import LiveView, progress_line, ProgressPrinter
 
         args, procs, agents = self.args, self.procs, self.agents
-        durable = agents + [k for k in procs if k == 'job_source']
+        # restarted when they die (--restart): the journaled agents and job source, and the
+        # workers (stateless: their lost jobs run again)
+        durable = agents + [k for k in procs if k == 'job_source' or k.startswith('worker_')]
         now_ns = self.node.get_clock().now().nanoseconds
         start_mono = time.monotonic() + (start_ns - now_ns) / 1e9
         end = start_mono + ticks * self.tick_period + EXIT_MARGIN_S
@@ -555,7 +557,8 @@ def _restart_crashed(procs, agents, p: Plan, outs, restarts: dict[str, int],
         restarts[name] = restarts.get(name, 0) + 1
         outs[name].write(f'\n--- lb-launch: exit code {code}; restart {restarts[name]} ---\n')
         outs[name].flush()
-        say(f'lb-launch: {name} exited with code {code}; restarting it from its journal')
+        say(f'lb-launch: {name} exited with code {code}; restarting it' +
+            ('' if name.startswith('worker_') else ' from its journal'))
         procs[name] = subprocess.Popen(p.commands[name], stdout=outs[name],
                                        stderr=subprocess.STDOUT, start_new_session=True)
 

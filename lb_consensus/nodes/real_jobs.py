@@ -14,8 +14,9 @@ Endpoints (jobs mode), relative to the run's namespace:
 - action client ``lb/agent_<i>/execute`` (ExecuteJob) with ``executor:=action``: waiting
   jobs go to the worker from the queue's head, one goal per job, up to
   ``worker_concurrency`` at once, as soon as a slot is free (a result frees one). A worker
-  that vanishes (its server leaves the graph) loses its jobs' executions: they wait again,
-  up to ``max_attempts`` executions, then fail.
+  that vanishes (its server leaves the graph, or is replaced by a restarted one: checked
+  every tick by the GID of its status publisher) loses its jobs' executions: they wait
+  again, up to ``max_attempts`` executions, then fail.
 """
 
 from __future__ import annotations
@@ -68,6 +69,12 @@ class RealJobs:
         if self.core.cfg.executor == 'action':
             self.client = ActionClient(agent, ExecuteJob, topics.execute_action(i))
         self._in_flight: dict[int, Any] = {}  # job id -> goal handle (None: not yet accepted)
+        # job id -> the worker processes (their status publishers' GIDs) that could hold it:
+        # when none of them is left, the execution is lost (a worker restarted at once has
+        # a new GID, and its predecessor's goals never end)
+        self._servers_of: dict[int, frozenset[bytes]] = {}
+        self._status_topic = agent.resolve_topic_name(
+            topics.execute_action(i)) + '/_action/status'
         agent.create_service(SubmitJobs, topics.submit_service(i), self.on_submit)
 
     # -- submission -------------------------------------------------------------------------
@@ -112,8 +119,10 @@ class RealJobs:
                             job_ids=[j.id for j in jobs])
         msg.header.stamp = self.agent.get_clock().now().to_msg()
         self._pub_started.publish(msg)
+        servers = self._servers()
         for job in jobs:
             self._in_flight[job.id] = None
+            self._servers_of[job.id] = servers
             goal = ExecuteJob.Goal(jobs=jobs_to_msg([job]), agent_id=self.agent.agent_id)
             future = self.client.send_goal_async(goal)
             future.add_done_callback(lambda f, j=job.id: self._on_goal(j, f))
@@ -132,6 +141,7 @@ class RealJobs:
         if job not in self._in_flight:
             return
         del self._in_flight[job]
+        self._servers_of.pop(job, None)
         res = future.result() if not future.exception() else None
         outcomes = list(res.result.outcomes) if res is not None else []
         # aborted (a worker stopping: its jobs CANCELLED) or without an outcome: the
@@ -158,8 +168,13 @@ class RealJobs:
             return
         agent.report_ended(ended)
 
+    def _servers(self) -> frozenset[bytes]:
+        return frozenset(bytes(info.endpoint_gid) for info in
+                         self.agent.get_publishers_info_by_topic(self._status_topic))
+
     def _lost(self, job: int) -> None:
         self._in_flight.pop(job, None)
+        self._servers_of.pop(job, None)
         self._requeued(job, self.core.on_outcome(job, None))
 
     def _requeued(self, job: int, what: str) -> None:
@@ -173,9 +188,13 @@ class RealJobs:
         """Every finish: a worker gone from the graph loses what it ran; dispatch."""
         if self.client is None:
             return
-        if self._in_flight and not self.client.server_is_ready():
+        if self._in_flight:
+            servers = self._servers() if self.client.server_is_ready() else frozenset()
+            ready = bool(servers) or self.client.server_is_ready()
             for job in list(self._in_flight):
-                self._lost(job)
+                known = self._servers_of.get(job, frozenset())
+                if (known and not known & servers) or not ready:
+                    self._lost(job)
         self.dispatch()
 
     @property
