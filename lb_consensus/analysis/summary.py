@@ -110,6 +110,9 @@ def _simulate(results: list[AnalysisResult],
     if replicas == 0:
         return {'skipped': '--sim-replicas 0 (the comparison with the simulator is off)'}
     run = results[0]['run']
+    if any(r['run'].real is not None for r in results):
+        return {'skipped': 'the run served real jobs (lb-submit): the simulator replays the '
+                           "scenario's workload, not the clients' submissions"}
     ticks = max(r['run'].ticks for r in results)
     if ticks < 2:
         return {'skipped': f'the run has {ticks} tick(s): the simulator needs 2 or more'}
