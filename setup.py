@@ -45,6 +45,7 @@ setup(
             'lb-analyze = lb_consensus.cli.analyze:main',
             'lb-param = lb_consensus.cli.param:main',
             'lb-top = lb_consensus.cli.top:main',
+            'lb-submit = lb_consensus.cli.submit:main',
         ],
     },
 )
