@@ -1,11 +1,12 @@
 """lb-faults: the fault scenarios over real DDS, each checked job by job (``make faults``).
 
 ``lb-faults [CASE ...] [--config F] [--out DIR] [--duration S] [--fault-at T] [--fault-ticks K]
-[--eps E] [--json]`` runs each case as real processes with ``lb-launch`` (the partition: two
-launchers in two network namespaces, ``scripts/netns_hosts.sh``), reads its bag with the
-analysis, and prints one JSON table: per case the jobs injected, completed, queued, in flight,
-held by a dead agent's journal, lost and duplicated (both must be 0), and the ticks from the
-end of the fault back to epsilon-consensus. Cases:
+[--eps E] [--tick-period P] [--real-config F] [--real-duration S]`` runs each case as real
+processes with ``lb-launch`` (the partition: two launchers in two network namespaces,
+``scripts/netns_hosts.sh``), reads its bag with the analysis, and prints one JSON table: per
+case the jobs injected, completed, queued, in flight, held by a dead agent's journal, lost and
+duplicated (both must be 0), and the ticks from the end of the fault back to
+epsilon-consensus. Cases (default: all):
 
 - ``baseline``: no fault (the reference level);
 - ``kill_restart``: agent 3 is SIGKILLed at the fault tick and restarted from its journal;
@@ -20,9 +21,27 @@ end of the fault back to epsilon-consensus. Cases:
   bridge); host 1's link is set down for ``--fault-ticks`` and up again. Each side must
   balance within itself while cut, and the whole network come back to consensus after.
 
+The real-job cases (``cli/faults_real.py``; ``--real-config``, default
+``config/six_node_real.yaml``, for ``--real-duration`` seconds, default each case's own, 15-35
+s) submit jobs with ``lb-submit --wait`` to workers and account for every one in the bag
+(``lb-analyze``'s ``real_jobs`` and ``ledger``): keys submitted, accepted, refused by reason,
+succeeded, failed, duplicates and lost (0), each case's checks and whether all held:
+
+- ``real_worker_kill``: agent 4's sleep_worker SIGKILLed mid-job and restarted: its job runs
+  again (attempts 2), every key succeeds once;
+- ``real_agent_restart``: agent 4 SIGKILLed and restarted from its journal with its waiting
+  and running jobs: every key succeeds, a second result of a key is a duplicate;
+- ``real_submit_failover``: the agent lb-submit tries first is SIGSTOPped while it submits
+  (continued before the run ends): its batches go to the others, every key succeeds;
+- ``real_bad_input``: malformed lines (lb-submit), an oversized payload and a submission over
+  ``max_jobs`` (the agent), commands not on a command_worker's allow-list (FAILED with the
+  reason): each refused with its reason, the rest succeed, nothing accepted lost.
+
 Consensus: the RMS load deviation sqrt(mean_i (x_i - xbar)^2) <= ``eps`` (load units) for
 ``HOLD`` ticks running; "back" is counted from the end of the fault (the restart, the heal).
-Output: DIR/faults.json, DIR/faults.md, DIR/faults.png and each case's bag and logs.
+Output: DIR/faults.json, DIR/faults.md (a table of the consensus cases, one of the real-job
+cases), DIR/faults.png (the consensus cases) and each case's bag, logs and (real cases) jobs
+file, lb-submit summary and lb-analyze report. Exit code 1 if a case failed.
 """
 
 from __future__ import annotations
@@ -41,6 +60,7 @@ from typing import Any, Mapping, NamedTuple, Sequence, TYPE_CHECKING, TypedDict
 import numpy as np
 
 from lb_consensus.cli.errors import command, Parser
+from lb_consensus.cli.faults_real import REAL_CASES, REAL_CONFIG
 from lb_consensus.nodes.launch_plan import executable
 from lb_consensus.core.scenario import load_scenario
 
@@ -50,7 +70,7 @@ if TYPE_CHECKING:
 __all__ = ['CASES', 'main', 'run_case', 'recovery_ticks', 'rms_deviation']
 
 CASES = ('baseline', 'kill_restart', 'kill_no_restart', 'host_kill_restart', 'source_restart',
-         'loss_dup', 'partition')
+         'loss_dup', 'partition') + REAL_CASES
 HOLD = 10            # ticks in eps-consensus that count as being back
 VICTIM = 3           # the agent killed
 HOST_A, HOST_B = [0, 1, 2], [3, 4, 5]
@@ -144,10 +164,18 @@ def netns_available() -> str | None:
 
 def run_case(case: str, out: Path, *, config: Path, duration: float, fault_at: int,
              fault_ticks: int, eps: float, tick_period: float = 0.1,
-             env: dict | None = None) -> dict[str, Any]:
-    """Run one case; its figures (see the module docstring)."""
+             env: dict | None = None, real_config: Path = REAL_CONFIG,
+             real_duration: float | None = None) -> dict[str, Any]:
+    """Run one case; its figures (see the module docstring). The real cases run
+    ``real_config`` for ``real_duration`` seconds (None: the case's own, faults_real.SPECS)
+    and take neither ``config``, ``duration`` nor the fault's ticks."""
     if case not in CASES:
         raise FaultError(f'case {case!r} is not one of {", ".join(CASES)}')
+    if case in REAL_CASES:
+        from lb_consensus.cli.faults_real import run_real_case
+
+        return run_real_case(case, out, config=real_config, duration=real_duration,
+                             tick_period=tick_period, env=env)
     env = dict(os.environ if env is None else env)
     work = out / case
     if work.exists():
@@ -444,6 +472,8 @@ def _table(results: list[dict]) -> str:
             '| fault ticks | back to ε (ticks) | within ε after | passed |')
     rows = [head, '|' + '---|' * 12]
     for r in results:
+        if r['case'] in REAL_CASES:
+            continue  # their own table
         if 'skipped' in r:
             rows.append(f'| {r["case"]} | skipped: {r["skipped"]} |' + ' |' * 10)
             continue
@@ -457,13 +487,43 @@ def _table(results: list[dict]) -> str:
     return '\n'.join(rows)
 
 
+def _real_table(results: list[dict]) -> str:
+    """The real cases: keys submitted, accepted, refused by reason, succeeded, failed,
+    duplicates, lost, keys run again and whether every check held."""
+    rows = ['| case | keys submitted | accepted | refused (by reason) | succeeded | failed '
+            '| duplicates | lost | run again | passed |', '|' + '---|' * 10]
+    for r in results:
+        if r['case'] not in REAL_CASES:
+            continue
+        why = ', '.join(f'{k} {v}' for k, v in sorted(r['refused_by_reason'].items()))
+        failed = [k for k, ok in r['checks'].items() if not ok]
+        rows.append(f'| {r["case"]} | {r["keys_submitted"]} | {r["accepted"]} | {r["refused"]}'
+                    f'{f" ({why})" if why else ""} | {r["succeeded"]} | {r["failed"]} '
+                    f'| {r["duplicates"]} | {r["lost"]} | {r.get("keys_run_again", "—")} '
+                    f'| {"yes" if r["passed"] else "NO: " + "; ".join(failed)} |')
+    return '\n'.join(rows)
+
+
+def _said(r: dict) -> str:
+    """A case's line on stderr."""
+    if 'skipped' in r:
+        return f'skipped ({r["skipped"]})'
+    if r['case'] in REAL_CASES:
+        return (f'{r["keys_submitted"]} keys, accepted {r["accepted"]}, refused {r["refused"]}, '
+                f'succeeded {r["succeeded"]}, failed {r["failed"]}, duplicates '
+                f'{r["duplicates"]}, lost {r["lost"]}, {"passed" if r["passed"] else "FAILED"}'
+                f', {r["wall_s"]} s')
+    return (f'injected {r["jobs_injected"]}, lost {r["lost"]}, duplicated {r["duplicated"]}, '
+            f'back to eps in {r["ticks_back_to_eps"]} ticks, {r["wall_s"]} s')
+
+
 def _plot(results: list[dict], out: Path) -> None:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     from lb_consensus import analysis
 
-    done = [r for r in results if 'skipped' not in r]
+    done = [r for r in results if 'skipped' not in r and r['case'] not in REAL_CASES]
     if not done:
         return
     fig, axes = plt.subplots(len(done), 1, figsize=(9, 2.2 * len(done)), sharex=True,
@@ -499,12 +559,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--eps', type=float, default=8.0, help='RMS load deviation of '
                         'epsilon-consensus (load units)')
     parser.add_argument('--tick-period', type=float, default=0.1)
+    parser.add_argument('--real-config', type=Path, default=REAL_CONFIG,
+                        help='the scenario of the real-job cases')
+    parser.add_argument('--real-duration', type=float, metavar='S',
+                        help="seconds per real-job case (default: each case's own)")
     args = parser.parse_args(argv)
     cases = args.cases or list(CASES)
     bad = [c for c in cases if c not in CASES]
     if bad:
         raise FaultError(f'case {bad[0]!r} is not one of {", ".join(CASES)}')
     load_scenario(args.config)
+    load_scenario(args.real_config)
+    if args.real_duration is not None and not args.real_duration > 0:
+        raise FaultError(f'--real-duration: {args.real_duration:g} is not allowed; expected '
+                         'seconds > 0')
     if args.fault_at * args.tick_period >= args.duration:
         raise FaultError(f'--fault-at {args.fault_at} is after the run '
                          f'({args.duration:g} s of {args.tick_period:g} s ticks)')
@@ -514,14 +582,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f'lb-faults: {case} ...', file=sys.stderr, flush=True)
         r = run_case(case, args.out, config=args.config.resolve(), duration=args.duration,
                      fault_at=args.fault_at, fault_ticks=args.fault_ticks, eps=args.eps,
-                     tick_period=args.tick_period)
+                     tick_period=args.tick_period, real_config=args.real_config.resolve(),
+                     real_duration=args.real_duration)
         results.append(r)
-        print(f'lb-faults: {case}: ' + (f'skipped ({r["skipped"]})' if 'skipped' in r else
-              f'injected {r["jobs_injected"]}, lost {r["lost"]}, duplicated '
-              f'{r["duplicated"]}, back to eps in {r["ticks_back_to_eps"]} ticks, '
-              f'{r["wall_s"]} s'), file=sys.stderr, flush=True)
+        print(f'lb-faults: {case}: {_said(r)}', file=sys.stderr, flush=True)
     (args.out / 'faults.json').write_text(json.dumps(results, indent=2))
-    (args.out / 'faults.md').write_text('# lb-faults\n\n' + _table(results) + '\n')
+    tables = [t(results) for t, kind in ((_table, False), (_real_table, True))
+              if any((r['case'] in REAL_CASES) == kind for r in results)]
+    (args.out / 'faults.md').write_text('# lb-faults\n\n' + '\n\n'.join(tables) + '\n')
     _plot(results, args.out)
     print(json.dumps(results, indent=2))
     print(f'lb-faults: table in {args.out / "faults.md"}, plot {args.out / "faults.png"}',

@@ -27,8 +27,10 @@ it in an earlier call whose answer came too late or was lost; the key is in the 
 once. Any other refusal is final and counted by its reason (the first words,
 ``realjobs.REASONS``; ``no answer`` when no agent answered the batch at all).
 
-**Results.** ``--wait`` subscribes to ``<NS>/lb/results`` (JobResult; reliable, volatile,
-a history of 2 x jobs, 1000 to 100000) before the first batch, waits (up to 5 s) until it has
+**Results.** ``--wait`` subscribes to ``<NS>/lb/results`` (JobResult; reliable, transient
+local as the agents publish it, so that a writer matched late, an agent discovered late or
+restarted, still delivers the results it keeps (the last 200); a history of 2 x jobs, 1000 to
+100000) before the first batch, waits (up to 5 s) until it has
 matched every results writer in the graph, submits, then waits until every accepted key has
 a result, or ``--timeout`` seconds (default 3600) after the last batch. A key's outcome is its
 first success, else its first result; every further result of the key is a duplicate
@@ -585,7 +587,7 @@ class _Ros:
                                 _secs(msg.finished)), time.monotonic())
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                          reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.results = self.node.create_subscription(JobResult, RESULTS_TOPIC, take, qos)
 
     def results_matched(self) -> bool:

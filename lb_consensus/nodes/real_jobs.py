@@ -16,7 +16,9 @@ Endpoints (jobs mode), relative to the run's namespace:
   ``worker_concurrency`` at once, as soon as a slot is free (a result frees one). A worker
   that vanishes (its server leaves the graph, or is replaced by a restarted one: checked
   every tick by the GID of its status publisher) loses its jobs' executions: they wait
-  again, up to ``max_attempts`` executions, then fail.
+  again, up to ``max_attempts`` executions, then fail. One worker per agent: a server that
+  was not there at a job's dispatch is its replacement (a SIGKILLed worker stays in the
+  graph until its DDS lease runs out, 20 s; its goals never end), so the job is lost at once.
 """
 
 from __future__ import annotations
@@ -70,8 +72,8 @@ class RealJobs:
             self.client = ActionClient(agent, ExecuteJob, topics.execute_action(i))
         self._in_flight: dict[int, Any] = {}  # job id -> goal handle (None: not yet accepted)
         # job id -> the worker processes (their status publishers' GIDs) that could hold it:
-        # when none of them is left, the execution is lost (a worker restarted at once has
-        # a new GID, and its predecessor's goals never end)
+        # when none of them is left, or another one came (a worker restarted has a new GID,
+        # and its predecessor's goals never end), the execution is lost
         self._servers_of: dict[int, frozenset[bytes]] = {}
         self._status_topic = agent.resolve_topic_name(
             topics.execute_action(i)) + '/_action/status'
@@ -193,7 +195,8 @@ class RealJobs:
             ready = bool(servers) or self.client.server_is_ready()
             for job in list(self._in_flight):
                 known = self._servers_of.get(job, frozenset())
-                if (known and not known & servers) or not ready:
+                replaced = bool(servers - known) or not known & servers
+                if (known and replaced) or not ready:
                     self._lost(job)
         self.dispatch()
 

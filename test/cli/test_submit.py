@@ -21,7 +21,7 @@ rclpy = pytest.importorskip('rclpy')
 from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from lb_consensus.core.realjobs import check_submission, job_id, Limits  # noqa: E402
 from lb_consensus.nodes.topics import RESULTS_TOPIC, submit_service  # noqa: E402
@@ -96,7 +96,8 @@ class StubNetwork:
         self.pending: list[tuple] = []
         self.results = self.node.create_publisher(
             JobResult, RESULTS_TOPIC, QoSProfile(depth=1000,
-                                                 reliability=ReliabilityPolicy.RELIABLE))
+                                                 reliability=ReliabilityPolicy.RELIABLE,
+                                                 durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.published = 0
         self.node.create_timer(0.02, self._publish_one)
         self.executor = MultiThreadedExecutor(num_threads=6, context=context)

@@ -4,6 +4,10 @@ worker that vanishes mid-job (the job runs again on the next one), the journal."
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -155,6 +159,61 @@ def test_a_worker_lost_mid_job_runs_the_job_again_on_the_next(ros_context, tmp_p
         ex.remove_node(good.node)
         good.node.destroy_node()
     finally:
+        ex.shutdown()
+        for n in (a, client.node):
+            n.destroy_node()
+
+
+def _sleep_worker(env: dict[str, str], name: str, speed: float) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, '-m', 'lb_consensus.nodes.workers', 'sleep_worker', '--ros-args',
+         '-r', f'__node:={name}', '-p', 'agent_id:=0', '-p', f'speed:={speed}'], env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def test_a_worker_sigkilled_and_restarted_loses_its_job_when_the_new_one_comes(
+        ros_context, ros_env, tmp_path):
+    """A SIGKILLed worker stays in the graph until its DDS lease runs out (20 s): the job is
+    requeued as soon as the restarted worker (a new GID) is there, not then."""
+    ex = SingleThreadedExecutor(context=ros_context)
+    a, client = agent(ros_context, tmp_path, worker_concurrency=1), Client(ros_context)
+    for n in (a, client.node):
+        ex.add_node(n)
+    status = a.resolve_topic_name(topics.execute_action(0)) + '/_action/status'
+    servers_at_requeue: list[int] = []
+    client.node.create_subscription(
+        JobsCompleted, topics.requeued_topic(0), lambda m: servers_at_requeue.append(
+            len(client.node.get_publishers_info_by_topic(status))), CONTROL_QOS)
+    both = []  # the killed worker and the restarted one in the graph at once
+    client.node.create_timer(0.05, lambda: both.append(True) if not both and
+                             client.node.count_publishers(status) >= 2 else None)
+    first = _sleep_worker(ros_env, 'worker_first', 1.0)  # 600 s for the job: killed first
+    second = None
+    try:
+        assert spin_until(ex, lambda: client.node.count_publishers(status) == 1, 60.0)
+        assert list(client.submit(ex, [submission('long', 600.0)]).accepted) == [True]
+        assert spin_until(ex, lambda: client.started, 60.0), 'not dispatched'
+        spin_until(ex, lambda: False, 1.0)  # the goal reaches the worker (or not: lost too)
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait()
+        second = _sleep_worker(ros_env, 'worker_second', 1000.0)
+        assert spin_until(ex, lambda: client.results, 120.0), 'no result after the restart'
+        (r,) = client.results
+        assert r.key == 'long' and r.attempts == 2 and r.worker == 'worker_second'
+        assert r.status == JobResult.SUCCEEDED and client.requeued == [r.job_id]
+        if not both:
+            pytest.skip('the killed worker left the graph (its lease ran out) before the '
+                        'restarted one came: nothing to replace')
+        assert servers_at_requeue[0] >= 2, 'requeued only once the killed worker had left'
+    finally:
+        for p in (first, second):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
         ex.shutdown()
         for n in (a, client.node):
             n.destroy_node()
