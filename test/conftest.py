@@ -76,3 +76,16 @@ def reaped(proc: subprocess.Popen):
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+
+
+def find_node_pid(name: str, under) -> int | None:
+    """The pid of the node process started as ``__node:=name`` for this test's run (a
+    command line that mentions ``under``, e.g. the test's tmp_path)."""
+    for pid in os.listdir('/proc'):
+        try:
+            cmd = open(f'/proc/{pid}/cmdline', 'rb').read().split(b'\0')
+        except OSError:
+            continue
+        if f'__node:={name}'.encode() in cmd and any(str(under).encode() in c for c in cmd):
+            return int(pid)
+    return None

@@ -17,7 +17,7 @@ from conftest import REPO
 NODE_EXECUTABLES = ['load_agent', 'topology_manager', 'job_source', 'bag_recorder',
                     'agent_host', 'sleep_worker', 'command_worker']
 # the console scripts that talk to DDS themselves (the launcher and the fault runner start runs)
-DDS_COMMANDS = {'launch', 'faults', 'param', 'top', 'live', 'submit'}
+DDS_COMMANDS = {'launch', 'faults', 'param', 'top', 'live', 'submit', 'ros_session'}
 ROS_MODULES = ('rclpy', 'rcl_interfaces', 'lb_consensus_msgs', 'builtin_interfaces', 'std_msgs',
                'diagnostic_msgs', 'action_msgs')
 

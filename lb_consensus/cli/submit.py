@@ -56,13 +56,13 @@ from collections import Counter
 from dataclasses import dataclass, field
 import json
 import math
-import os
 import re
 import signal
 import sys
 import time
 from typing import Any, Callable, Iterable, NamedTuple, Sequence, TextIO
 
+from lb_consensus.cli.ros_session import RosSession
 from lb_consensus.cli.errors import command, Parser, UsageError
 from lb_consensus.core.realjobs import MAX_KEY_CHARS, REASONS, STATUSES
 
@@ -547,27 +547,12 @@ def _send(ros: _Ros, ring: AgentRing, batch: list[Job], timeout: float, tally: T
     tally.unanswered(keys)
 
 
-class _Ros:
+class _Ros(RosSession):
     """lb-submit's own rclpy Context and node: the SubmitJobs clients and the results."""
 
     def __init__(self, ns: str, tally: Tally, results_depth: int) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-
+        super().__init__('lb_submit', ns)
         self.ns = ns
-        self.context = Context()
-        rclpy.init(context=self.context)
-        try:
-            self.node = Node(f'lb_submit_{os.getpid()}', namespace=ns or None,
-                             context=self.context)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-        except BaseException:
-            rclpy.try_shutdown(context=self.context)
-            raise
-        self.domain = self.context.get_domain_id()
         self.clients: dict[int, Any] = {}
         self.pattern = re.compile(re.escape(ns) + r'/lb/agent_(\d+)/submit')
         self.results: Any = None
@@ -624,30 +609,6 @@ class _Ros:
             client.remove_pending_request(future)  # a late answer is dropped
             return None
         return future.result()
-
-    def spin_until(self, deadline: float, stop: Callable[[], bool]) -> bool:
-        """Take what arrives until ``stop()`` (True) or the monotonic ``deadline`` (False);
-        Ctrl-C (also when rclpy's handler shut the context down) is a KeyboardInterrupt."""
-        from rclpy.executors import ExternalShutdownException
-
-        while not stop():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            if not self.context.ok():
-                raise KeyboardInterrupt
-            try:
-                self.executor.spin_once(timeout_sec=min(0.05, left))
-            except ExternalShutdownException:
-                raise KeyboardInterrupt from None
-        return True
-
-    def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 def _secs(stamp: Any) -> float:

@@ -25,8 +25,9 @@ import shutil
 import signal
 import sys
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
+from lb_consensus.cli.ros_session import RosSession
 from lb_consensus.cli.errors import command, Parser, UsageError
 from lb_consensus.cli.live import LiveView, render
 
@@ -83,53 +84,16 @@ def _leave(signum: int, frame: Any) -> None:
     raise SystemExit(128 + signum)
 
 
-class _Ros:
+class _Ros(RosSession):
     """lb-top's own rclpy Context, node, executor and LiveView."""
 
     def __init__(self, ns: str) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-
-        self.context = Context()
-        rclpy.init(context=self.context)
-        try:
-            self.node = Node(f'lb_top_{os.getpid()}', namespace=ns or None,
-                             context=self.context)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-        except BaseException:
-            rclpy.try_shutdown(context=self.context)
-            raise
+        super().__init__('lb_top', ns)
         self.view = LiveView(self.node, ns)
-        self.domain = self.context.get_domain_id()
-
-    def spin_until(self, deadline: float, stop: Callable[[], bool]) -> bool:
-        """Take what arrives until ``stop()`` (True) or the monotonic ``deadline`` (False).
-        Ctrl-C is a KeyboardInterrupt also when rclpy's signal handler took the SIGINT and
-        shut the context down instead (which one runs depends on where the signal lands)."""
-        from rclpy.executors import ExternalShutdownException
-
-        while not stop():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            if not self.context.ok():
-                raise KeyboardInterrupt
-            try:
-                self.executor.spin_once(timeout_sec=min(0.05, left))
-            except ExternalShutdownException:
-                raise KeyboardInterrupt from None
-        return True
 
     def close(self) -> None:
-        import rclpy
-
         self.view.destroy()
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
+        super().close()
 
 
 def _once(ros: _Ros, args: argparse.Namespace) -> int:

@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from conftest import reaped, REPO, VENV_BIN
+from conftest import find_node_pid, reaped, REPO, VENV_BIN
 
 pytestmark = pytest.mark.ros
 
@@ -54,18 +54,6 @@ def journal_tick(path) -> int | None:
     return None if row is None else int(row[0])
 
 
-def find_agent(name: str, under) -> int | None:
-    """The pid of the load_agent process ``name`` started for this test's run."""
-    for pid in os.listdir('/proc'):
-        try:
-            cmd = open(f'/proc/{pid}/cmdline', 'rb').read().split(b'\0')
-        except OSError:
-            continue
-        if f'__node:={name}'.encode() in cmd and any(str(under).encode() in c for c in cmd):
-            return int(pid)
-    return None
-
-
 def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
     bag = tmp_path / 'bag'
     ticks, kill_at = 120, 30
@@ -82,7 +70,7 @@ def test_agent_killed_mid_run_restarts_from_its_journal(ros_env, tmp_path):
             if tick is not None and tick >= kill_at:
                 break
             time.sleep(0.05)
-        victim = find_agent('load_agent_2', tmp_path)
+        victim = find_node_pid('load_agent_2', tmp_path)
         assert tick is not None and tick >= kill_at and victim is not None, \
             f'agent 2 did not reach tick {kill_at} (journal: tick {tick}, pid {victim})'
         assert tick < ticks - 40, f'agent 2 was at tick {tick} already: not mid-run'

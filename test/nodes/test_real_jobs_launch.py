@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from conftest import reaped, REPO, spin_until, VENV_BIN
+from conftest import find_node_pid, reaped, REPO, spin_until, VENV_BIN
 
 rclpy = pytest.importorskip('rclpy')
 from lb_consensus_msgs.msg import JobArrivals  # noqa: E402
@@ -24,17 +24,6 @@ from lb_consensus.nodes import topics  # noqa: E402
 from lb_consensus.nodes.qos import CONTROL_QOS  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(400)]
-
-
-def _agent_pid(name: str, under) -> int | None:
-    for pid in os.listdir('/proc'):
-        try:
-            cmd = open(f'/proc/{pid}/cmdline', 'rb').read().split(b'\0')
-        except OSError:
-            continue
-        if f'__node:={name}'.encode() in cmd and any(str(under).encode() in c for c in cmd):
-            return int(pid)
-    return None
 
 
 def test_submitted_jobs_survive_a_planned_shutdown_and_are_all_accounted(ros_env, ros_context,
@@ -66,7 +55,7 @@ def test_submitted_jobs_survive_a_planned_shutdown_and_are_all_accounted(ros_env
             # once the agent has recorded them, it is told to stop
             assert spin_until(ex, lambda: sum(len(m.jobs) for m in accepted) >= 150, 120.0), \
                 f'agent 4 accepted {sum(len(m.jobs) for m in accepted)} of 150'
-            victim = _agent_pid('load_agent_4', tmp_path)
+            victim = find_node_pid('load_agent_4', tmp_path)
             assert victim is not None
             os.kill(victim, signal.SIGTERM)
             out, err = submit.communicate(timeout=180)
