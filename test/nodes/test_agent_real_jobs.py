@@ -158,3 +158,18 @@ def test_a_worker_lost_mid_job_runs_the_job_again_on_the_next(ros_context, tmp_p
         ex.shutdown()
         for n in (a, client.node):
             n.destroy_node()
+
+
+def test_a_real_job_keeps_its_key_attempts_and_payload_through_a_transfer_message():
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from lb_consensus.core.agent_core import JobRecord
+    from lb_consensus.core.realjobs import job_id
+    from lb_consensus.nodes.load_agent import jobs_from_msg, jobs_to_msg
+    from lb_consensus_msgs.msg import JobTransfer
+
+    jobs = [JobRecord(job_id(2, 7), 3.5, 123_456_789, 4, 'k-7', 2, b'\x00payload\xff'),
+            JobRecord(11, 1.0, 5, 1)]  # a simulated one beside it
+    wire = serialize_message(JobTransfer(jobs=jobs_to_msg(jobs)))
+    back = jobs_from_msg(deserialize_message(wire, JobTransfer).jobs)
+    assert back == jobs
