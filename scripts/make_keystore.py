@@ -24,9 +24,10 @@ The keystore (CA and governance) is made if it does not exist; each ``--enclave`
 subscribe ``rt/lb/*``, ``rq/*``, ``rr/*``, ``rt/rosout``, ``rt/parameter_events``,
 ``rt/diagnostics`` and
 ``ros_discovery_info`` (the rmw's graph topic). With ``--agent ID`` the enclave is one
-agent's: it may publish only its own ``lb/agent_ID/{load,delay,completed}`` and the
-transfer/ack/request topics of other agents, and subscribe its own inboxes and every load
-topic, so DDS access control itself stops it from speaking as another agent. With
+agent's: it may publish only its own ``lb/agent_ID/{load,delay,completed}`` (and, for
+real jobs, ``{submitted,started,requeued}`` and ``lb/results``) and the
+transfer/ack/request topics of other agents, and subscribe its own inboxes (and its
+worker's ExecuteJob feedback and status) and every load topic, so DDS access control itself stops it from speaking as another agent. With
 ``--neighbors`` as well (its E_max neighbours, in and out), it may write only their inboxes
 and read only their loads.
 Then run a node with:
@@ -161,12 +162,14 @@ def topic_rules(agent: int | None, neighbors: list[int] | None = None
     own = f'rt/lb/agent_{agent}'
     others = ['rt/lb/agent_*'] if neighbors is None else [f'rt/lb/agent_{j}'
                                                           for j in sorted(set(neighbors))]
-    publish = [f'{own}/load', f'{own}/delay', f'{own}/completed',
+    publish = [f'{own}/load', f'{own}/delay', f'{own}/completed', f'{own}/submitted',
+               f'{own}/started', f'{own}/requeued', 'rt/lb/results',
                *[f'{o}/{box}' for o in others for box in ('transfer', 'transfer_ack',
                                                            'request')],
                'rt/lb/arrival_ack', 'rt/lb/parameters', *ROS_COMMON]
     subscribe = [*[f'{o}/load' for o in others], f'{own}/transfer', f'{own}/transfer_ack',
-                 f'{own}/request', f'{own}/arrivals', 'rt/lb/topology', 'rt/lb/control',
+                 f'{own}/request', f'{own}/arrivals', f'{own}/execute/_action/*',
+                 'rt/lb/topology', 'rt/lb/control',
                  'rt/lb/tuning', *ROS_COMMON]
     return publish, subscribe
 

@@ -34,6 +34,8 @@ _INT = {'uint8', 'uint16', 'uint32', 'uint64', 'int8', 'int16', 'int32', 'int64'
 def _base_value(kind: str, k: int):
     if kind == 'bool':
         return True
+    if kind in ('uint8', 'octet', 'byte'):
+        return (7 * k + 1) % 256
     if kind in _INT:
         return (-3 - k) if kind.startswith('int') else 1_000 + 7 * k
     if kind in ('float32', 'float64'):

@@ -21,6 +21,8 @@ def sample_value(type_name: str, k: int):
         return [sample_value(inner, k + i) for i in range(3)]
     if type_name == 'boolean':
         return True
+    if type_name in ('uint8', 'octet'):
+        return (7 * k + 1) % 256
     if type_name in ('uint32', 'uint64'):
         return 1_000 + 7 * k if type_name == 'uint32' else 2**40 + 11 * k
     if type_name in ('int32', 'int64'):

@@ -4,7 +4,6 @@ worker that vanishes mid-job (the job runs again on the next one), the journal."
 
 from __future__ import annotations
 
-import threading
 import time
 
 import pytest
@@ -20,6 +19,7 @@ from rclpy.action import ActionServer  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.task import Future  # noqa: E402
 
 from lb_consensus.core.realjobs import is_real  # noqa: E402
 from lb_consensus.nodes import topics  # noqa: E402
@@ -30,21 +30,20 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(180)]
 
 
 class Worker:
-    """An ExecuteJob server that holds each goal until the test releases it (or answers at
-    once with ``hold=False``): the test decides when jobs end."""
+    """An ExecuteJob server that answers each goal at once, or (``hold``) never: a worker
+    that dies mid-job."""
 
     def __init__(self, context, agent: int, name: str, hold: bool = False) -> None:
         self.node = Node(name, context=context)
         self.hold = hold
         self.goals: list = []
-        self.release = threading.Event()
         self.server = ActionServer(self.node, ExecuteJob, topics.execute_action(agent),
                                    execute_callback=self.execute)
 
-    def execute(self, handle):
+    async def execute(self, handle):
         self.goals.append(handle.request)
         if self.hold:
-            return None  # a generator would be needed to hold: the test drops the node
+            await Future()  # never done: the worker dies mid-job (the test drops the node)
         handle.succeed()
         job = handle.request.jobs[0]
         now = self.node.get_clock().now().to_msg()
