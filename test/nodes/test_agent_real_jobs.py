@@ -1,6 +1,7 @@
 """A LoadAgent with real jobs over DDS, in one executor: submission (accepted and refused),
 dispatch to a worker (a minimal ExecuteJob server written here), results on lb/results, a
-worker that vanishes mid-job (the job runs again on the next one), the journal."""
+worker that vanishes mid-job or is SIGKILLed and restarted (the job runs again on the next one),
+the journal."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -24,6 +24,7 @@ from rclpy.action import ActionServer  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.task import Future  # noqa: E402
 
 from lb_consensus.core.realjobs import is_real  # noqa: E402
 from lb_consensus.nodes import topics  # noqa: E402
@@ -34,21 +35,20 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(180)]
 
 
 class Worker:
-    """An ExecuteJob server that holds each goal until the test releases it (or answers at
-    once with ``hold=False``): the test decides when jobs end."""
+    """An ExecuteJob server that answers each goal at once, or (``hold``) never: a worker
+    that dies mid-job."""
 
     def __init__(self, context, agent: int, name: str, hold: bool = False) -> None:
         self.node = Node(name, context=context)
         self.hold = hold
         self.goals: list = []
-        self.release = threading.Event()
         self.server = ActionServer(self.node, ExecuteJob, topics.execute_action(agent),
                                    execute_callback=self.execute)
 
-    def execute(self, handle):
+    async def execute(self, handle):
         self.goals.append(handle.request)
         if self.hold:
-            return None  # a generator would be needed to hold: the test drops the node
+            await Future()  # never done: the worker dies mid-job (the test drops the node)
         handle.succeed()
         job = handle.request.jobs[0]
         now = self.node.get_clock().now().to_msg()
@@ -162,6 +162,21 @@ def test_a_worker_lost_mid_job_runs_the_job_again_on_the_next(ros_context, tmp_p
         ex.shutdown()
         for n in (a, client.node):
             n.destroy_node()
+
+
+def test_a_real_job_keeps_its_key_attempts_and_payload_through_a_transfer_message():
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from lb_consensus.core.agent_core import JobRecord
+    from lb_consensus.core.realjobs import job_id
+    from lb_consensus.nodes.load_agent import jobs_from_msg, jobs_to_msg
+    from lb_consensus_msgs.msg import JobTransfer
+
+    jobs = [JobRecord(job_id(2, 7), 3.5, 123_456_789, 4, 'k-7', 2, b'\x00payload\xff'),
+            JobRecord(11, 1.0, 5, 1)]  # a simulated one beside it
+    wire = serialize_message(JobTransfer(jobs=jobs_to_msg(jobs)))
+    back = jobs_from_msg(deserialize_message(wire, JobTransfer).jobs)
+    assert back == jobs
 
 
 def _sleep_worker(env: dict[str, str], name: str, speed: float) -> subprocess.Popen:
