@@ -33,7 +33,7 @@ help:
 	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'
 	@echo 'make bench-twin    DDS ensembles against the simulator and the averaged model (JSON, ~25 min)'
 	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
-	@echo 'make faults        crash, partition, loss and restart scenarios over DDS (JSON, runs/faults/)'
+	@echo 'make faults        crash, partition, loss, restart and real-job scenarios over DDS (JSON, runs/faults/)'
 	@echo 'make security-check  the keystore against a Fast DDS with DDS Security (Debian 2.9, unpacked)'
 	@echo 'make soak          30 min of arrivals on 16 agents: memory and ledger (JSON, runs/bench/)'
 	@echo 'make clean         remove $(VENV), build and run outputs'
@@ -94,7 +94,7 @@ bench-sim: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_sim.py --out runs/bench/sim.json
 
 # The fault scenarios over real DDS (the partition needs root for network namespaces):
-# a JSON table on stdout, runs/faults/faults.{json,md,png}. About 5 minutes.
+# a JSON table on stdout, runs/faults/faults.{json,md,png}. About 9 minutes.
 faults: setup
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) OPENBLAS_NUM_THREADS=1 $(VENV)/bin/lb-faults --out runs/faults $(FAULTS_ARGS)
 

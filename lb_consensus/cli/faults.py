@@ -409,20 +409,50 @@ def _dead_journal(run: Run, led: Mapping[str, Any], logs: Path,
 
     Plus the completions of its last tick, if it died before reporting them; its pending
     transfers the bag shows accepted are the receivers' (a restart resolves them), the
-    others are in flight."""
+    others are in flight. A kill between the last commit and the messages of that tick also
+    leaves jobs of its pending transfers at it in the bag (the transfer never left) and jobs
+    of its queue in flight to it (it accepted them, the acknowledgement never left)."""
     path = logs / 'journal' / f'agent_{VICTIM}.sqlite'
     held, outbox_completed = _journal_jobs(path)
     unreported = len(set(outbox_completed) - set(run.completions['id'].tolist()))
     unjournaled = _applied_after_journal(run, path)
+    unsent, unacked = _caught_by_the_kill(run, path)
     there = led['held_at_end'][VICTIM]
     return {'held_by_dead_journal': held['queued'],
             'dead_journal': {**held, 'completed_unreported': unreported,
                              'applied_after_last_commit': unjournaled,
+                             'transfers_never_sent': unsent, 'accepts_never_acked': unacked,
                              'bag_queued_there': there['queued'],
                              'bag_in_flight_from_it': there['in_flight_from']},
-            'journal_matches_bag': held['queued'] + unreported + unjournaled ==
-            there['queued'],
+            'journal_matches_bag': held['queued'] + unreported + unjournaled + unsent -
+            unacked == there['queued'],
             'consensus_among': agents}
+
+
+def _caught_by_the_kill(run: Run, path: Path) -> tuple[int, int]:
+    """The dead agent's jobs between its last commit and that tick's messages: in its
+    journal's pending transfers but at it in the bag, and in its journal's queue but in
+    flight (to it) in the bag."""
+    from lb_consensus.analysis import ledger_states
+    from lb_consensus.core.journal import Journal
+
+    last = Journal(path.parent, VICTIM).load() if path.exists() else None
+    if last is None:
+        return 0, 0
+    snap = last[1]
+    states = ledger_states(run)[1]
+    if states is None:  # (a jobs-mode bag always has them)
+        return 0, 0
+
+    def where(job: int) -> tuple[int, bool, int] | None:
+        k = states.index_of.get(job)
+        return None if k is None else (int(states.holder[k]), bool(states.in_flight[k]),
+                                       int(states.completed[k]))
+    pending = [int(j[0]) for _, _, jobs, *_ in snap['pending'] for j in jobs]
+    queued = [int(j[0]) for j in snap['queue']['jobs']]
+    unsent = sum(1 for j in pending if where(j) == (VICTIM, False, 0))
+    unacked = sum(1 for j in queued if (w := where(j)) is not None and w[1] and not w[2])
+    return unsent, unacked
 
 
 def _partition_sides(q: np.ndarray, p: np.ndarray, err: np.ndarray,

@@ -5,6 +5,7 @@ the journal."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -179,6 +180,9 @@ def test_a_real_job_keeps_its_key_attempts_and_payload_through_a_transfer_messag
     assert back == jobs
 
 
+LEASE_S = 20.0  # Fast DDS: a participant that stops announcing itself is dropped after it
+
+
 def _sleep_worker(env: dict[str, str], name: str, speed: float) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, '-m', 'lb_consensus.nodes.workers', 'sleep_worker', '--ros-args',
@@ -195,12 +199,10 @@ def test_a_worker_sigkilled_and_restarted_loses_its_job_when_the_new_one_comes(
     for n in (a, client.node):
         ex.add_node(n)
     status = a.resolve_topic_name(topics.execute_action(0)) + '/_action/status'
-    servers_at_requeue: list[int] = []
-    client.node.create_subscription(
-        JobsCompleted, topics.requeued_topic(0), lambda m: servers_at_requeue.append(
-            len(client.node.get_publishers_info_by_topic(status))), CONTROL_QOS)
-    both = []  # the killed worker and the restarted one in the graph at once
-    client.node.create_timer(0.05, lambda: both.append(True) if not both and
+    at: dict[str, float] = {}  # when: killed, both in the graph at once, requeued
+    client.node.create_subscription(JobsCompleted, topics.requeued_topic(0), lambda m: at.
+                                    setdefault('requeued', time.monotonic()), CONTROL_QOS)
+    client.node.create_timer(0.05, lambda: at.setdefault('both', time.monotonic()) if
                              client.node.count_publishers(status) >= 2 else None)
     first = _sleep_worker(ros_env, 'worker_first', 1.0)  # 600 s for the job: killed first
     second = None
@@ -211,15 +213,17 @@ def test_a_worker_sigkilled_and_restarted_loses_its_job_when_the_new_one_comes(
         spin_until(ex, lambda: False, 1.0)  # the goal reaches the worker (or not: lost too)
         os.kill(first.pid, signal.SIGKILL)
         first.wait()
+        at['killed'] = time.monotonic()
         second = _sleep_worker(ros_env, 'worker_second', 1000.0)
         assert spin_until(ex, lambda: client.results, 120.0), 'no result after the restart'
         (r,) = client.results
         assert r.key == 'long' and r.attempts == 2 and r.worker == 'worker_second'
         assert r.status == JobResult.SUCCEEDED and client.requeued == [r.job_id]
-        if not both:
-            pytest.skip('the killed worker left the graph (its lease ran out) before the '
-                        'restarted one came: nothing to replace')
-        assert servers_at_requeue[0] >= 2, 'requeued only once the killed worker had left'
+        if at.get('both', math.inf) - at['killed'] > LEASE_S / 2:
+            pytest.skip('the restarted worker came too late to tell its replacing the killed '
+                        'one from the killed one\'s lease running out')
+        # requeued soon after the new one came, well before the old one's lease ran out
+        assert at['requeued'] - at['both'] < LEASE_S / 2, at
     finally:
         for p in (first, second):
             if p is not None and p.poll() is None:
