@@ -16,13 +16,15 @@ case's own checks (``checks`` in its result: one line each, all must hold). Case
   and restarted from its journal recovers its waiting jobs and the ones on its worker (they
   run again); every key succeeds, a second result of a key is a duplicate (reported, not
   counted twice).
-- ``real_submit_failover``: 150 jobs (cost 2-6) to ``--agents 2,0,1``; the agent lb-submit
-  tries first (agent 0: lb-submit goes round the agents in id order) is SIGSTOPped before
-  lb-submit starts and SIGCONTinued once lb-submit has submitted every job (at the latest
-  half-way through the run, and always before the run ends: a stopped agent would ignore
-  the launcher's SIGINT and SIGTERM and fail the run). Its batch goes to the next agent after
-  ``--answer-timeout 3``; the stopped agent may take that batch when it continues (the same
-  keys accepted twice: two copies, both run, the key counted once). Every key succeeds.
+- ``real_submit_failover``: 150 jobs (cost 2-6) to ``--agents 2,0,1`` in batches of 2, with
+  journals (each answer waits for a commit: lb-submit takes about a second). The agent
+  lb-submit tries first (agent 0: lb-submit goes round the agents in id order) is SIGSTOPped
+  as soon as its first batch is answered (lb-submit's first progress line) and SIGCONTinued
+  once lb-submit has submitted every job (at the latest half-way through the run, and always
+  before it ends: a stopped agent would ignore the launcher's SIGINT and SIGTERM and fail
+  the run). The batch it gets while stopped goes to the next agent after ``--answer-timeout
+  3``; continued, the stopped agent takes that batch too: its keys are accepted twice, both
+  copies run, each key is counted once (a further result is a duplicate). Every key succeeds.
 - ``real_bad_input``: ``--executor action`` with a ``command_worker`` per agent started here
   (allow-list ``echo``) and a parameter file with ``max_jobs: 30`` and ``max_payload_bytes:
   512`` for the agents; one call (``--batch 100``) to agent 3 of: four malformed lines
@@ -51,7 +53,7 @@ import signal
 import subprocess
 import threading
 import time
-from typing import Any, NamedTuple, TYPE_CHECKING
+from typing import Any, Callable, NamedTuple, TYPE_CHECKING
 
 from lb_consensus.nodes.launch_plan import executable
 
@@ -93,8 +95,9 @@ SPECS = {
     'real_agent_restart': Spec(35.0, 'sleep', ('--restart', '--kill',
                                                f'agent_{VICTIM}@{KILL_AT_S:g}'),
                                ('--agents', str(VICTIM)), 200, (4, 12)),
-    'real_submit_failover': Spec(35.0, 'sleep', (), ('--agents', '2,0,1', '--answer-timeout',
-                                                     '3'), 150, (2, 6)),
+    # (journals: each answer waits for a commit, so lb-submit takes long enough to stop one)
+    'real_submit_failover': Spec(35.0, 'sleep', ('--journal',), (
+        '--agents', '2,0,1', '--batch', '2', '--answer-timeout', '3'), 150, (2, 6)),
     'real_bad_input': Spec(15.0, 'action', (), ('--agents', str(BAD_AGENT), '--batch', '100')),
 }
 
@@ -167,10 +170,12 @@ class _Submit:
     """lb-submit as a child: its summary (stdout) to a file, its stderr kept and logged, and
     how many jobs it has submitted (its progress lines)."""
 
-    def __init__(self, args: list[str], env: dict, work: Path) -> None:
+    def __init__(self, args: list[str], env: dict, work: Path,
+                 on_progress: Callable[[int], None] | None = None) -> None:
         self.stdout = work / 'submit.json'
         self.stderr: list[str] = []
         self.submitted = 0
+        self._on_progress = on_progress  # called (in the reader's thread) with submitted
         with open(self.stdout, 'w') as out:
             self.proc = subprocess.Popen([executable('lb-submit'), *args], env=env, stdout=out,
                                          stderr=subprocess.PIPE, text=True)
@@ -188,6 +193,8 @@ class _Submit:
                 m = re.match(r'submitted (\d+)/', line)
                 if m:
                     self.submitted = int(m.group(1))
+                    if self._on_progress is not None:
+                        self._on_progress(self.submitted)
 
     def summary(self, timeout: float) -> dict[str, Any]:
         """Its summary once it exits (FaultError: it did not, or printed none)."""
@@ -272,9 +279,11 @@ class _Stopped:
         self.stopped_at: float | None = None
         self.continued_at: float | None = None
 
-    def stop(self) -> None:
-        os.kill(self.pid, signal.SIGSTOP)
-        self.stopped_at = time.monotonic()
+    def stop(self, submitted: int = 0) -> None:
+        """SIGSTOP, once (``submitted``: lb-submit's progress, the reader's callback)."""
+        if self.stopped_at is None and submitted >= 1:
+            os.kill(self.pid, signal.SIGSTOP)
+            self.stopped_at = time.monotonic()
 
     def cont(self) -> None:
         if self.stopped_at is not None and self.continued_at is None:
@@ -285,28 +294,28 @@ class _Stopped:
             self.continued_at = time.monotonic()
 
 
-def _failover_victim(work: Path, launch: _Launch, spec: Spec) -> _Stopped:
-    """The agent lb-submit tries first (its agents in id order): SIGSTOPped."""
+def _failover_victim(work: Path, spec: Spec) -> _Stopped:
+    """The agent lb-submit tries first (its agents in id order), to be SIGSTOPped."""
     agents = sorted(int(a) for a in spec.submit[spec.submit.index('--agents') + 1].split(','))
     command = json.loads((work / 'bag.logs' / 'commands.json').read_text())[f'agent_{agents[0]}']
     pid = _pid_of(command)
     if pid is None:
         raise _error(f'real_submit_failover: no process of agent {agents[0]} ({command[0]})')
-    victim = _Stopped(agents[0], pid)
-    victim.stop()
-    return victim
+    return _Stopped(agents[0], pid)
 
 
 def _submission(case: str, work: Path, jobs: Path, env: dict, launch: _Launch,
                 duration: float) -> tuple[dict[str, Any], _Submit, _Stopped | None]:
-    """lb-submit of the jobs (real_submit_failover: with its first agent stopped meanwhile);
-    its summary."""
+    """lb-submit of the jobs and its summary; real_submit_failover: its first agent is
+    stopped once lb-submit has had its first batch answered (its first progress line), and
+    continued once every job is submitted."""
     spec = SPECS[case]
-    victim = _failover_victim(work, launch, spec) if case == 'real_submit_failover' else None
+    victim = _failover_victim(work, spec) if case == 'real_submit_failover' else None
     total = sum(1 for line in jobs.read_text().splitlines() if line.strip())
     try:
         sub = _Submit([str(jobs), *spec.submit, '--wait', '--json', '--progress', '--timeout',
-                       f'{duration + 30:g}'], env, work)
+                       f'{duration + 30:g}'], env, work,
+                      on_progress=victim.stop if victim is not None else None)
         if victim is not None:
             assert launch.tick0 is not None  # _wait_start
             latest = launch.tick0 + duration / 2
@@ -455,15 +464,17 @@ def _failover_checks(res: dict[str, Any], victim: _Stopped | None) -> None:
     checks: dict[str, bool] = res['checks']
     assert victim is not None  # real_submit_failover stops one
     stopped = victim.agent
-    late = res['per_agent'].get(str(stopped), {}).get('accepted', 0)
-    res['stopped_agent'] = {'agent': stopped, 'accepted_after_sigcont': late,
-                            'stopped_s': round((victim.continued_at or math.nan) -
-                                               (victim.stopped_at or math.nan), 1)}
-    live = sum(a['accepted'] for k, a in res['per_agent'].items() if k != str(stopped))
-    checks[f'agent {stopped} stopped while lb-submit submitted; every key accepted by '
-           'another'] = live == res['accepted'] and victim.continued_at is not None
-    checks['what the stopped agent took late are duplicates of accepted keys'] = \
-        res['keys_accepted_twice'] == late
+    res['stopped_agent'] = {
+        'agent': stopped, 'copies_accepted': res['per_agent'].get(str(stopped), {}).get(
+            'accepted', 0), 'stopped_s': round((victim.continued_at or math.nan) -
+                                             (victim.stopped_at or math.nan), 1)}
+    checks[f'agent {stopped} stopped while lb-submit submitted, continued before the end'] = \
+        victim.stopped_at is not None and victim.continued_at is not None
+    checks['every further copy is a key accepted twice (counted once)'] = \
+        res['copies'] - res['accepted'] == res['keys_accepted_twice']
+    # the batch it got while stopped went to another agent, and it took it on SIGCONT
+    checks[f'agent {stopped} was sent a batch while stopped (its keys accepted twice)'] = \
+        res['keys_accepted_twice'] > 0
 
 
 def _bad_input_checks(work: Path, res: dict[str, Any], expect: dict[str, Any], sub: _Submit,
