@@ -266,9 +266,21 @@ def _wait_start(launch: _Launch, work: Path) -> None:
     while launch.tick0 is None and launch.proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     if launch.tick0 is None:
+        _end_launch(launch)
+        raise _error(f'the run did not start; see {work / "launch.log"}')
+
+
+def _end_launch(launch: _Launch) -> None:
+    """An lb-launch still running (a case that went wrong): SIGINT, so that it stops its
+    children (each in its own session: a SIGKILLed launcher would leave them), then SIGKILL."""
+    if launch.proc.poll() is not None:
+        return
+    launch.proc.send_signal(signal.SIGINT)
+    try:
+        launch.proc.wait(timeout=90.0)
+    except subprocess.TimeoutExpired:
         launch.proc.kill()
         launch.proc.wait()
-        raise _error(f'the run did not start; see {work / "launch.log"}')
 
 
 class _Stopped:
@@ -359,9 +371,7 @@ def run_real_case(case: str, out: Path, *, config: Path = REAL_CONFIG,
         summary, sub, victim = _submission(case, work, jobs, env, launch, duration)
         code = launch.wait(duration + 120.0)
     finally:
-        if launch.proc.poll() is None:
-            launch.proc.kill()
-            launch.proc.wait()
+        _end_launch(launch)
         worker_codes = _stop_workers(workers)
     ana = _analyze(work, env)
     result = _judge(case, summary, ana, expect)
