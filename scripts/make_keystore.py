@@ -27,7 +27,8 @@ subscribe ``rt/lb/*``, ``rq/*``, ``rr/*``, ``rt/rosout``, ``rt/parameter_events`
 agent's: it may publish only its own ``lb/agent_ID/{load,delay,completed}`` (and, for
 real jobs, ``{submitted,started,requeued}`` and ``lb/results``) and the
 transfer/ack/request topics of other agents, and subscribe its own inboxes (and its
-worker's ExecuteJob feedback and status) and every load topic, so DDS access control itself stops it from speaking as another agent. With
+worker's ExecuteJob feedback and status) and every load topic, so DDS access control
+itself stops it from speaking as another agent. With
 ``--neighbors`` as well (its E_max neighbours, in and out), it may write only their inboxes
 and read only their loads.
 Then run a node with:
