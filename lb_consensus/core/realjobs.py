@@ -26,10 +26,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 
-__all__ = ['REAL_BIT', 'MAX_KEY_CHARS', 'Limits', 'REASONS', 'STATUSES', 'job_id',
+__all__ = ['EXECUTORS', 'REAL_BIT', 'MAX_KEY_CHARS', 'Limits', 'REASONS', 'STATUSES', 'job_id',
            'is_real', 'agent_of', 'check_submission']
 
 REAL_BIT = 1 << 62
+# who serves an agent's queue: the paper's p_i per tick, or a worker (ExecuteJob)
+EXECUTORS = ('simulated', 'action')
 _AGENT_SHIFT = 40  # 2^40 submissions per agent, 2^22 agents
 MAX_KEY_CHARS = 256
 

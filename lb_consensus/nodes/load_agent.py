@@ -50,6 +50,7 @@ from lb_consensus.core import workload
 from lb_consensus.core.agent_core import AgentConfig, AgentCore, EndedJob, JobRecord, \
     MeasurementRefused, TickActions, Tuning
 from lb_consensus.core.journal import Journal, JournalError
+from lb_consensus.core.realjobs import EXECUTORS
 from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
     ParameterRecord, RunClock, run_node, stamp_to_ns
 from lb_consensus.nodes.diagnostics import declare_thresholds, DiagnosticsPublisher
@@ -181,7 +182,7 @@ class LoadAgent(Node):
         self.executor_kind = self._param(
             'executor', 'simulated', "who runs the jobs: 'simulated' (p_i work units per "
             "tick) or 'action' (a worker serving ExecuteJob, docs/workers.md)", str)
-        if self.executor_kind not in ('simulated', 'action'):
+        if self.executor_kind not in EXECUTORS:
             raise ParameterError(f'parameter executor: {self.executor_kind!r} is not allowed; '
                                  "expected 'simulated' or 'action'")
         self.max_attempts = self._param('max_attempts', 3, 'executions of a real job before '

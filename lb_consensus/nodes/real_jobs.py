@@ -42,9 +42,7 @@ from lb_consensus.nodes.qos import CONTROL_QOS
 if TYPE_CHECKING:
     from lb_consensus.nodes.load_agent import LoadAgent
 
-__all__ = ['RealJobs', 'EXECUTORS']
-
-EXECUTORS = ('simulated', 'action')
+__all__ = ['RealJobs']
 
 
 class RealJobs:
@@ -164,11 +162,9 @@ class RealJobs:
     def report_late(self) -> None:
         """Results that came after the run's last tick: committed and reported now (there
         is no finish to do it), as one JobsCompleted of the last tick."""
-        agent = self.agent
         ended = self.core.take_ended()
-        if not ended:
-            return
-        agent.report_ended(ended)
+        if ended:
+            self.agent.report_ended(ended)
 
     def _servers(self) -> frozenset[bytes]:
         return frozenset(bytes(info.endpoint_gid) for info in
@@ -199,10 +195,6 @@ class RealJobs:
                 if (known and replaced) or not ready:
                     self._lost(job)
         self.dispatch()
-
-    @property
-    def in_flight(self) -> int:
-        return len(self._in_flight)
 
     # -- results ----------------------------------------------------------------------------
 
