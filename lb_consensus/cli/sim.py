@@ -2,7 +2,7 @@
 
     lb-sim CONFIG [--mode paper|jobs] [--replicas R] [--ticks T] [--no-redistribution]
            [--out DIR] [--json] [--seed S] [--record-every K] [--workers W]
-           [--progress | --no-progress] [--no-plot]
+           [--progress | --no-progress] [--no-plot] [--compress]
 
 Prints a short summary (the summary JSON with ``--json``) on stdout and a progress bar on
 stderr for long runs. Bad input is one line ``lb-sim: <message>`` on stderr, exit 2.
@@ -18,10 +18,11 @@ depend on W).
 
 With bands, ``bands.png`` is drawn by a helper process forked at the start (``_Plotter``:
 it imports matplotlib and builds the figure while the run goes on, and draws while sim.npz
-is written; the bands are computed while the records are compressed); where fork is
+is written; the bands are computed while the records are written); where fork is
 missing, in this process after the run. ``--no-plot`` skips bands.png (the bands stay in
 sim.npz and summary.json): matplotlib is about a third of the command's CPU time on a large
-fluid run.
+fluid run. sim.npz is written uncompressed (as np.savez); ``--compress`` deflates it (about
+40 % of the size on a fluid run, 0.5 s more on ring_1024 with 64 replicas).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ if TYPE_CHECKING:
 __all__ = ['main']
 
 LONG_RUN = 5e7  # agent-ticks above which the progress bar is on by default (on a terminal)
-PLOT_AGENTS = 12  # bands.png shows at most this many agents (the first ones)
+PLOT_AGENTS = 7  # bands.png shows at most this many agents (the first ones)
 
 
 def _int_at_least(low: int):
@@ -90,6 +91,8 @@ def _parser() -> Parser:
                    'depend on it)')
     p.add_argument('--no-plot', action='store_true',
                    help='do not draw bands.png (the bands stay in sim.npz and summary.json)')
+    p.add_argument('--compress', action='store_true',
+                   help='deflate sim.npz (as np.savez_compressed; smaller, slower to write)')
     bar = p.add_mutually_exclusive_group()
     bar.add_argument('--progress', dest='progress', action='store_true', default=None,
                      help='always show the progress bar on stderr')
@@ -323,9 +326,9 @@ def _run(args: argparse.Namespace, scenario: Scenario, plotter: _Plotter) -> int
                 plotter.plot(found, out / 'bands.png')
             return found
 
-        result.save(out, bands=bands)
+        result.save(out, bands=bands, compress=args.compress)
     else:
-        result.save(out)
+        result.save(out, compress=args.compress)
     plotter.wait()
     summary = result.summary()
     if result.bands is not None and not args.no_plot:

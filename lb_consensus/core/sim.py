@@ -674,9 +674,12 @@ class SimResult:
         return out
 
     def save(self, out_dir: str | Path, *,
-             bands: Callable[[], SimBands] | None = None) -> Path:
+             bands: Callable[[], SimBands] | None = None, compress: bool = False) -> Path:
         """Write ``sim.npz`` (record_ticks, loads, queues, metric_*, theory_*, band_*) and
         ``summary.json``.
+
+        ``compress``: deflate the members (zlib level NPZ_LEVEL, as np.savez_compressed
+        does); by default they are stored, as np.savez does (np.load reads both).
 
         ``bands``: a function giving the run's bands (``ensemble.ensemble_bands``), run in
         a thread while the other arrays are compressed (both mostly without the GIL); its
@@ -691,7 +694,7 @@ class SimResult:
         if self.theory is not None:
             arrays['theory_mse'] = self.theory['mse']
             arrays['theory_trajectory'] = self.theory['trajectory']
-        with _NpzWriter(out / 'sim.npz') as npz:
+        with _NpzWriter(out / 'sim.npz', compress=compress) as npz:
             if bands is None:
                 npz.write(arrays)
             else:
@@ -707,23 +710,26 @@ class SimResult:
         return out
 
 
-NPZ_LEVEL = 1  # zlib level of sim.npz: about 2x faster than numpy's (6), ~10 % larger
+NPZ_LEVEL = 1  # zlib level of a compressed sim.npz: about 2x faster than numpy's (6)
 
 
 class _NpzWriter:
-    """``np.savez_compressed`` at zlib level NPZ_LEVEL, member by member: the same
-    members, read by np.load.
+    """``np.savez`` (or, ``compress``, ``np.savez_compressed`` at zlib level NPZ_LEVEL),
+    member by member: the same members, read by np.load.
 
-    (lb-sim on ring_1024, 64 replicas, 600 ticks, --record-every 10: 40 MB of arrays,
-    mostly the float32 loads and queues; level 6 wrote 14.6 MB in 1.0-1.1 s, level 1
-    16.1 MB in 0.5 s.)
+    (lb-sim on ring_1024, 64 replicas, 600 ticks, --record-every 10: 42 MB of arrays,
+    mostly the float32 loads and queues; stored in 0.07 s; level 1 wrote 16.1 MB in 0.5 s,
+    level 6 14.6 MB in 1.0-1.1 s: a third of the command's time after the simulation.)
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, *, compress: bool = False) -> None:
         import zipfile
 
-        self.zip = zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
-                                   compresslevel=NPZ_LEVEL)
+        if compress:
+            self.zip = zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_DEFLATED,
+                                       compresslevel=NPZ_LEVEL)
+        else:
+            self.zip = zipfile.ZipFile(path, 'w', compression=zipfile.ZIP_STORED)
 
     def write(self, arrays: dict[str, np.ndarray]) -> None:
         for key, value in arrays.items():

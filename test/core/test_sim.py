@@ -233,15 +233,16 @@ def test_save_writes_npz_and_summary(tmp_path):
     assert data['metric_err'].shape == (21, 2)
 
 
-@pytest.mark.parametrize('bands', [False, True])
-def test_sim_npz_holds_what_savez_compressed_would(bands, tmp_path):
+@pytest.mark.parametrize(('bands', 'compress'), [(False, False), (True, False), (True, True)])
+def test_sim_npz_holds_what_savez_would(bands, compress, tmp_path):
     import zipfile
 
     from lb_consensus.core.ensemble import ensemble_bands
 
     res = simulate(SIX, replicas=3, ticks=30, record_every=4)
     # with bands: computed in save()'s thread while the records are written
-    out = res.save(tmp_path / 'run', bands=(lambda: ensemble_bands(res)) if bands else None)
+    out = res.save(tmp_path / 'run', bands=(lambda: ensemble_bands(res)) if bands else None,
+                   compress=compress)
     assert (res.bands is not None) == bands
     ref = tmp_path / 'ref.npz'
     arrays = {'record_ticks': res.record_ticks, 'loads': res.loads, 'queues': res.queues,
@@ -256,7 +257,8 @@ def test_sim_npz_holds_what_savez_compressed_would(bands, tmp_path):
             assert got[key].dtype == want[key].dtype
             np.testing.assert_array_equal(got[key], want[key])
     with zipfile.ZipFile(out / 'sim.npz') as z:
-        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+        assert {i.compress_type for i in z.infolist()} == {
+            zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED}
 
 
 def _cli(argv, capsys):
@@ -308,3 +310,20 @@ def test_cli_json_summary_and_files(capsys, tmp_path):
                            '--mode', 'jobs', '--no-redistribution', '--out',
                            str(tmp_path / 'j')], capsys)
     assert code == 0 and 'mode jobs' in out and 'redistribution off' in out
+
+
+@pytest.mark.parametrize('flag', [False, True])
+def test_cli_compress_deflates_sim_npz_with_the_same_arrays(flag, capsys, tmp_path):
+    import zipfile
+
+    out_dir = tmp_path / 'o'
+    argv = [str(REPO / 'config' / 'six_node.yaml'), '--ticks', '20', '--json', '--no-plot',
+            '--out', str(out_dir), '--replicas', '2', '--seed', '3']
+    code, _, err = _cli(argv + (['--compress'] if flag else []), capsys)
+    assert code == 0, err
+    with zipfile.ZipFile(out_dir / 'sim.npz') as z:
+        kinds = {i.compress_type for i in z.infolist()}
+    assert kinds == {zipfile.ZIP_DEFLATED if flag else zipfile.ZIP_STORED}
+    ref = simulate(SIX.with_changes(seed=3), replicas=2, ticks=20)
+    with np.load(out_dir / 'sim.npz') as got:
+        np.testing.assert_array_equal(got['loads'], ref.loads)
