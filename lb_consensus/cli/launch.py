@@ -113,6 +113,10 @@ def options() -> Parser:
     parser.add_argument('--worker-concurrency', type=int, default=1, metavar='C',
                         help='jobs each agent runs on its worker at once (executor action '
                         'or sleep)')
+    parser.add_argument('--central', action='store_true',
+                        help='the baseline: a central dispatcher (one queue, the next job '
+                        'to the next free worker) instead of the agents; with --executor '
+                        'sleep or action')
     parser.add_argument('--no-redistribution', action='store_true',
                         help='the baseline: agents serve only their own jobs')
     parser.add_argument('--restart', action='store_true',
@@ -222,12 +226,28 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
         raise LaunchError(f'--hosts: {args.hosts} must be >= 1, and only on the primary')
     if (args.secondary or args.hosts > 1) and not args.agents:
         raise LaunchError('--secondary and --hosts need --agents (this host\'s share)')
+    if args.central:
+        _check_central(args)
     share = parse_agents(args.agents, scenario.n) if args.agents else None
     args.namespace = namespace(args.namespace)
     ticks = scenario.ticks
     if args.duration is not None:
         ticks = max(1, int(args.duration / args.tick_period))
     return scenario, ticks, share
+
+
+def _check_central(args: argparse.Namespace) -> None:
+    """--central: workers to dispatch to, one host, no bag (lb-submit --wait measures)."""
+    if args.executor == 'simulated':
+        raise LaunchError("--central: --executor simulated is not allowed; expected sleep "
+                          "(a sleep_worker per agent) or action (workers you start)")
+    for flag, given in (('--bag', args.bag is not None), ('--journal', args.journal),
+                        ('--agents', bool(args.agents)), ('--secondary', args.secondary),
+                        ('--hosts', args.hosts != 1), ('--replicas', args.replicas is not None),
+                        ('--agents-per-process', args.agents_per_process != 1)):
+        if given:
+            raise LaunchError(f'--central: {flag} is not allowed with the central dispatcher '
+                              '(one process, no bag; lb-submit --wait reports the results)')
 
 
 def _check_params_file(path: Path) -> None:
@@ -308,7 +328,8 @@ def _run(args: argparse.Namespace) -> int:
              params_file=(logs / 'params.yaml').resolve(),
              user_params=[f.resolve() for f in args.params_file],
              parameter_services=scenario.n <= MAX_PARAMETER_SERVICES,
-             executor=args.executor, worker_concurrency=args.worker_concurrency)
+             executor=args.executor, worker_concurrency=args.worker_concurrency,
+             central=args.central)
     p.write_parameters(logs / 'params.yaml', f'the parameters of the run {scenario.name}, '
                        f'written by lb-launch')
     kills = _parse_kills(args.kill, list(p.commands))
@@ -331,8 +352,11 @@ def _run(args: argparse.Namespace) -> int:
     run = _Launch(args, scenario, p, logs, bag is not None)
     try:
         run.start_processes()
-        start_ns, ticks = run.start_run(ticks)
-        run.supervise(start_ns, ticks, kills)
+        if args.central:
+            run.supervise_central(ticks, kills)
+        else:
+            start_ns, ticks = run.start_run(ticks)
+            run.supervise(start_ns, ticks, kills)
     except KeyboardInterrupt:
         run.interrupted = True
         print('lb-launch: interrupted; stopping', file=sys.stderr)
@@ -405,7 +429,7 @@ class _Launch:
 
     @property
     def agents(self) -> list[str]:
-        return [k for k in self.procs if k.startswith('agent')]
+        return [k for k in self.procs if k.startswith('agent') or k == 'central_dispatcher']
 
     def start_processes(self) -> None:
         for name, cmd in self.plan.commands.items():
@@ -462,6 +486,27 @@ class _Launch:
             view.destroy()
         self.failed += [f'{k}: still running after its ticks' for k in agents
                         if procs[k].poll() is None]
+
+    def supervise_central(self, ticks: int, kills: list[tuple[float, str]]) -> None:
+        """--central: until the dispatcher is done (the run's ticks) or gone; --kill (from
+        the start of the processes) and, with --restart, the workers restarted."""
+        from lb_consensus.cli.live import ProgressPrinter
+
+        start = time.monotonic()
+        end = start + ticks * self.tick_period + EXIT_MARGIN_S
+        workers = [k for k in self.procs if k.startswith('worker_')]
+        printer = ProgressPrinter(sys.stdout, every_s=PROGRESS_EVERY_S)
+        print(f'lb-launch: central_dispatcher and {len(workers)} workers started; the run '
+              f'ends in {ticks * self.tick_period:g} s', flush=True)
+        while time.monotonic() < end and self.procs['central_dispatcher'].poll() is None:
+            self.executor.spin_once(timeout_sec=0.1)
+            self._kill_due(kills, start, printer)
+            if self.args.restart:
+                _restart_crashed(self.procs, workers, self.plan, self.outs, self.restarts,
+                                 printer.message)
+        printer.finish()
+        if self.procs['central_dispatcher'].poll() is None:
+            self.failed.append('central_dispatcher: still running after its ticks')
 
     def _kill_due(self, kills: list[tuple[float, str]], start_mono: float, printer) -> None:
         """SIGKILL the children whose --kill time came."""
@@ -577,8 +622,15 @@ def _summaries(logs: Path, procs) -> list[dict]:
 
 def _print_table(summaries: list[dict]) -> None:
     agents = sorted((s for s in summaries if 'agent' in s), key=lambda s: s['agent'])
-    if not agents:
-        return
+    if agents:
+        _print_agents(agents)
+    for s in summaries:
+        if s.get('node'):
+            print(f'{s["node"]}: ' + ', '.join(f'{k}={v}' for k, v in s.items()
+                                                if k != 'node' and not isinstance(v, dict)))
+
+
+def _print_agents(agents: list[dict]) -> None:
     print(f'\n{"agent":>5} {"ticks":>6} {"queue":>10} {"sent":>7} {"received":>8} '
           f'{"pending":>7} {"late":>5} {"refused":>7}')
     for s in agents:
@@ -586,10 +638,6 @@ def _print_table(summaries: list[dict]) -> None:
         print(f'{s["agent"]:>5} {s["ticks_published"]:>6} {s["queue"]:>10.1f} '
               f'{c["jobs_sent"]:>7} {c["jobs_received"]:>8} {s["pending_jobs"]:>7} '
               f'{s["late_phases"]:>5} {c["measurements_refused"]:>7}')
-    for s in summaries:
-        if s.get('node'):
-            print(f'{s["node"]}: ' + ', '.join(f'{k}={v}' for k, v in s.items()
-                                                if k != 'node' and not isinstance(v, dict)))
 
 
 if __name__ == '__main__':

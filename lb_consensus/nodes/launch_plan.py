@@ -136,7 +136,7 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          start: Start | None = Start(), run_namespace: str = '',
          params_file: Path | None = None, user_params: Sequence[Path] = (),
          parameter_services: bool = True, executor: str = 'simulated',
-         worker_concurrency: int = 1) -> Plan:
+         worker_concurrency: int = 1, central: bool = False) -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
@@ -149,7 +149,9 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     ``executor``: 'simulated' (the agents serve p_i per tick), 'action' (they dispatch to
     workers that the user starts, docs/workers.md) or 'sleep' (action, and a
     ``sleep_worker`` per agent, ``worker_<i>``, of speed p_i / tick_period: work units per
-    second matching the agent's productivity).
+    second matching the agent's productivity). ``central``: the benchmark's baseline, the
+    ``central_dispatcher`` (one queue, nodes/central_dispatcher.py) instead of the agents,
+    the topology manager, the job source and the run coordinator; it runs the run's ticks.
     """
     ns = namespace(run_namespace)
     run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
@@ -180,16 +182,20 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
         flat = {k: v for d in taken for k, v in d.items()}
         return head + [a for k, v in flat.items() for a in ('-p', f'{k}:={_value(v)}')] + \
             list(node_params)
-    _agents(p, scenario, agents, per_process, args, parameter_services)
+    if central:
+        _central(p, float(((start.ticks if start else 0) or scenario.ticks) * tick_period), args)
+    else:
+        _agents(p, scenario, agents, per_process, args, parameter_services)
     common = {k: run[k] for k in ('scenario', 'summary')}
-    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(common)])
-    if job_source:
+    if not central:
+        p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(common)])
+    if job_source and not central:
         source = {'journal_dir': str(journal)} if journal is not None else {}
         p.add('job_source', [executable('job_source'), '--ros-args', *args(common, source)])
     if bag is not None:
         p.add('bag_recorder', [executable('bag_recorder'), '--ros-args',
                                *args(p.parameters[f'{ALL_NAMESPACES}/bag_recorder'])])
-    if start is not None:
+    if start is not None and not central:
         _coordinator(p, start, bag is not None, args)
     if executor == 'sleep':  # after the coordinator: workers do not read lb/control
         for i in (list(range(scenario.n)) if agents is None else agents):
@@ -217,6 +223,16 @@ def _coordinator(p: Plan, start: Start, recorder: bool,
     run = {k: v for k, v in p.parameters[ALL_NODES].items() if k not in (
         'wait_for_start', 'journal_dir')}
     p.add('run_coordinator', [executable('run_coordinator'), '--ros-args', *args(run, coord)])
+
+
+def _central(p: Plan, duration: float, args: Callable[..., list[str]]) -> None:
+    """The central dispatcher: the run's scenario, tick period and worker concurrency."""
+    try:
+        cmd = [executable('central_dispatcher')]
+    except LaunchError:  # no console script (a venv installed before it): the module
+        cmd = [sys.executable, '-m', 'lb_consensus.nodes.central_dispatcher']
+    p.add('central_dispatcher', cmd + ['--ros-args', *args(
+        p.parameters[ALL_NODES], node_params=('-p', f'duration:={duration!r}'))])
 
 
 def _agents(p: Plan, scenario: Scenario, agents: list[int] | None, per_process: int,
