@@ -21,14 +21,19 @@ and responses, result requests and results, JobResults published; the action's f
 and status topics not counted) and ``messages_by_kind``.
 
 Parameters (read once at start; a bad one: one line, exit code 2):
-``scenario`` (YAML: the number of workers and their productivities, for ``measured_cost``)
-| ``workers`` (int >= 0, default 0: the scenario's n) | ``worker_concurrency`` (int >= 1,
-default 1: goals in flight per worker) | ``goal_jobs`` (int >= 1, default 1: jobs per goal,
-a batch from the queue's head) | ``agent_id`` (int >= 0, default 0: the SubmitJobs service
-it serves and the first 22 bits of its job ids) | ``duration`` (s >= 0, default 0: until
-stopped) | ``tick_period`` (s > 0, default 0.1: one work unit on a worker of productivity
-1) | ``default_cost`` (> 0, default 1.0) | ``max_attempts`` (int >= 1, default 3) |
-``max_jobs``, ``max_work``, ``max_payload_bytes`` (the queue's bounds, as an agent's).
+
+- ``scenario`` (YAML: the number of workers, and their productivities for ``measured_cost``);
+- ``workers`` (int >= 0, default 0: the scenario's n);
+- ``worker_concurrency`` (int >= 1, default 1: goals in flight per worker);
+- ``goal_jobs`` (int >= 1, default 1: jobs per goal, a batch from the queue's head, at most
+  1/n of the jobs waiting: fewer round trips, but a slow worker's batch at the tail can
+  lengthen the makespan);
+- ``agent_id`` (int >= 0, default 0: the SubmitJobs service it serves, the agent part of
+  its job ids);
+- ``duration`` (s >= 0, default 0: until stopped); ``tick_period`` (s > 0, default 0.1: a
+  work unit's time on a worker of productivity 1);
+- ``default_cost`` (> 0, default 1.0), ``max_attempts`` (int >= 1, default 3),
+  ``max_jobs``, ``max_work``, ``max_payload_bytes`` (the queue's bounds), as an agent's.
 
 ``python -m lb_consensus.nodes.central_dispatcher --ros-args -p scenario:=SCENARIO.yaml``
 """
@@ -176,8 +181,9 @@ class CentralDispatcher(Node):
                       key=lambda i: self.free_since[i])
         for i in free:
             while self.queue and self.busy[i] < self.concurrency:
-                self._send(i, [self._pop() for _ in range(min(self.goal_jobs,
-                                                              len(self.queue)))])
+                # a batch shrinks at the tail: at most a 1/n share of what waits
+                size = min(self.goal_jobs, max(1, len(self.queue) // self.n))
+                self._send(i, [self._pop() for _ in range(size)])
 
     def _pop(self) -> JobRecord:
         job = self.queue.popleft()
