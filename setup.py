@@ -36,6 +36,7 @@ setup(
             'run_coordinator = lb_consensus.nodes.run_coordinator:main',
             'sleep_worker = lb_consensus.nodes.workers:sleep_main',
             'command_worker = lb_consensus.nodes.workers:command_main',
+            'central_dispatcher = lb_consensus.nodes.central_dispatcher:main',
             # command-line tools
             'lb-demo-exchange = lb_consensus.cli.demo_exchange:main',
             'lb-theory = lb_consensus.cli.theory:main',

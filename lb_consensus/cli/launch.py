@@ -17,7 +17,10 @@ run, the others (``--secondary``) wait for its RunControl. The ``run_coordinator
 (nodes/run_coordinator.py) waits until every agent hears its neighbours and the recorder
 hears everyone, then publishes the RunControl that fixes tick 0 half a second ahead: every
 node ticks at start + t * period on its own clock. ``--namespace NS`` puts the whole run
-under NS. ``--seed S`` runs the scenario with the seed S instead of its own: lb-launch writes
+under NS. ``--central`` (with ``--executor sleep`` or ``action``) runs the benchmark's baseline
+instead of the agents: the ``central_dispatcher`` (one queue, nodes/central_dispatcher.py) and
+the workers, for the run's ticks, with no topology manager, job source or coordinator.
+``--seed S`` runs the scenario with the seed S instead of its own: lb-launch writes
 the scenario with ``seed: S`` into the logs (``scenario.yaml``, the rest of the text as it
 was) and every node reads that file, so the RunControl, and the bag, carry the seed the run
 had. When the agents have done their ticks (or ``--duration`` is over, or on Ctrl-C or

@@ -78,3 +78,34 @@ def test_central_dispatcher_runs_every_job_once_in_speed_shares(ros_env, ros_con
     assert counts['waiting'] == counts['in_flight'] == counts['requeued'] == 0, counts
     assert counts['messages'] >= 5 * JOBS, counts
     assert 'central_dispatcher: jobs=60' in text
+
+
+@pytest.mark.parametrize('argv, needle', [
+    ([], '--central: --executor simulated is not allowed'),
+    (['--executor', 'sleep', '--bag', 'BAG'], '--central: --bag is not allowed'),
+    (['--executor', 'sleep', '--agents', '0-2'], '--central: --agents is not allowed'),
+    (['--executor', 'sleep', '--replicas', '2', '--bag', 'BAG'],
+     '--central: --bag is not allowed'),
+])
+def test_central_bad_options_are_one_line(tmp_path, argv, needle, capsys):
+    from lb_consensus.cli import launch
+
+    argv = [str(a).replace('BAG', str(tmp_path / 'bag')) for a in argv]
+    code = launch.main([str(REPO / 'config' / 'six_node_real.yaml'), '--central', *argv])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_central_plan_has_the_dispatcher_and_workers_only(tmp_path):
+    from lb_consensus.core.scenario import load_scenario
+    from lb_consensus.nodes.launch_plan import plan, Start
+
+    config = REPO / 'config' / 'six_node_real.yaml'
+    p = plan(load_scenario(config), config, per_process=1, mode=None, bag=None,
+             tick_period=0.1, start=Start(ticks=250), executor='sleep', central=True,
+             params_file=tmp_path / 'params.yaml')
+    assert sorted(p.commands) == ['central_dispatcher'] + [f'worker_{i}' for i in range(6)]
+    cmd = p.commands['central_dispatcher']
+    assert cmd[-2:] == ['-p', 'duration:=25.0'] and '--params-file' in cmd
+    assert p.parameters['/**']['worker_concurrency'] == 1
