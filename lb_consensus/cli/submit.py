@@ -1,7 +1,8 @@
 """lb-submit: submit real jobs (JSON lines) to the agents of a live run, and wait for results.
 
-    lb-submit [FILE|-] [--namespace NS] [--agents 0,3,5] [--batch N] [--wait] [--timeout S]
-              [--answer-timeout S] [--discovery-timeout S] [--json] [--progress|--no-progress]
+    lb-submit [FILE|-] [--namespace NS] [--agents 0,3,5] [--batch N] [--spread random]
+              [--seed S] [--wait] [--timeout S] [--answer-timeout S] [--discovery-timeout S]
+              [--json] [--progress|--no-progress]
 
 **Input.** FILE (default ``-``, stdin) holds one job per line, a JSON object
 ``{"key": "k1", "cost": 2.5, "payload": "text"}``: ``key`` a string of 1..256 characters,
@@ -18,7 +19,8 @@ before every batch, so agents that appear later get batches too). lb-submit wait
 none: one line and exit code 2.
 
 **Submission.** Jobs go in batches of ``--batch`` (default 20) jobs per SubmitJobs call, one
-call at a time, the batches spread over the agents round robin. An agent that does not answer
+call at a time, the batches spread over the agents round robin (``--spread random``: each
+batch to an agent drawn uniformly, from ``--seed S``, default 0). An agent that does not answer
 within ``--answer-timeout`` seconds (default 5), or whose service is gone, is passed over:
 the same batch goes to the next agent (the agents that answered first, then the silent ones,
 every agent at most twice), and later batches skip it while others answer. A job refused
@@ -58,6 +60,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 import json
 import math
+import random
 import re
 import signal
 import sys
@@ -249,12 +252,14 @@ class Tally:
 
 
 class AgentRing:
-    """The agents, round robin: ``order()`` is where the next batch tries to go."""
+    """The agents, round robin (or, with ``rng``, from a uniformly drawn one): ``order()``
+    is where the next batch tries to go."""
 
-    def __init__(self, agents: Iterable[int]) -> None:
+    def __init__(self, agents: Iterable[int], rng: random.Random | None = None) -> None:
         self.agents = sorted(set(agents))
         self.silent: set[int] = set()
         self.turn = 0
+        self.rng = rng
 
     def add(self, agents: Iterable[int]) -> None:
         self.agents = sorted(set(self.agents) | set(agents))
@@ -265,7 +270,7 @@ class AgentRing:
         live = [a for a in self.agents if a not in self.silent]
         silent = [a for a in self.agents if a in self.silent]
         if live:
-            start = self.turn % len(live)
+            start = self.turn % len(live) if self.rng is None else self.rng.randrange(len(live))
             live = live[start:] + live[:start]
         self.turn += 1
         return (live + silent) * ROUNDS
@@ -398,6 +403,11 @@ def _options() -> Parser:
                    help='submit to these agents (default: every agent in the ROS graph)')
     p.add_argument('--batch', type=int, default=20, metavar='N',
                    help='jobs per SubmitJobs call (default 20)')
+    p.add_argument('--spread', choices=('round-robin', 'random'), default='round-robin',
+                   help='which agent each batch goes to: in turn (default) or drawn '
+                   'uniformly (--seed)')
+    p.add_argument('--seed', type=int, default=0, metavar='S',
+                   help='--spread random: the seed of the draws (default 0)')
     p.add_argument('--wait', action='store_true',
                    help='wait for the results of the accepted jobs (lb/results)')
     p.add_argument('--timeout', type=float, default=3600.0, metavar='S',
@@ -475,7 +485,8 @@ def _run(args: argparse.Namespace, jobs: list[Job], tally: Tally) -> None:
     ros = _Ros(args.namespace, tally, results_depth=min(max(1000, 2 * len(jobs)), 100_000)
                if args.wait else 0)
     try:
-        ring = AgentRing(_find_agents(ros, args))
+        ring = AgentRing(_find_agents(ros, args), random.Random(args.seed)
+                         if args.spread == 'random' else None)
         if args.wait:  # every results writer matched before the first call (bounded)
             ros.spin_until(time.monotonic() + MATCH_S, ros.results_matched)
         for start in range(0, len(jobs), args.batch):

@@ -12,8 +12,9 @@ Endpoints (jobs mode), relative to the run's namespace:
 - ``lb/results`` (JobResult): one per real job that ended, after the commit of its tick
   (with the tick's JobsCompleted, so the ledger sees it end like a simulated job);
 - action client ``lb/agent_<i>/execute`` (ExecuteJob) with ``executor:=action``: waiting
-  jobs go to the worker from the queue's head, one goal per job, up to
-  ``worker_concurrency`` at once, as soon as a slot is free (a result frees one). A worker
+  jobs go to the worker from the queue's head, one goal per job (up to ``worker_batch``
+  jobs per goal), up to ``worker_concurrency`` goals at once, as soon as a slot is free (a
+  result frees one). A worker
   that vanishes (its server leaves the graph, or is replaced by a restarted one: checked
   every tick by the GID of its status publisher) loses its jobs' executions: they wait
   again, up to ``max_attempts`` executions, then fail. One worker per agent: a server that
@@ -68,7 +69,12 @@ class RealJobs:
         self.client: ActionClient | None = None
         if self.core.cfg.executor == 'action':
             self.client = ActionClient(agent, ExecuteJob, topics.execute_action(i))
-        self._in_flight: dict[int, Any] = {}  # job id -> goal handle (None: not yet accepted)
+        self.batch = int(agent._param('worker_batch', 1, 'jobs per ExecuteJob goal at most '
+                                      '(executor action; for many short jobs)', int,
+                                      minimum=1))
+        self._in_flight: dict[int, int] = {}  # job id -> its goal's number
+        self._goals: dict[int, list[int]] = {}  # goal number -> its jobs still in flight
+        self._next_goal = 0
         # job id -> the worker processes (their status publishers' GIDs) that could hold it:
         # when none of them is left, or another one came (a worker restarted has a new GID,
         # and its predecessor's goals never end), the execution is lost
@@ -108,11 +114,12 @@ class RealJobs:
     # -- the worker -------------------------------------------------------------------------
 
     def dispatch(self) -> None:
-        """Send waiting jobs to the worker while it has free slots (not after the run)."""
+        """Send waiting jobs to the worker while it has free slots (not after the run): a
+        goal per free slot, each of up to ``worker_batch`` jobs from the queue's head."""
         if self.client is None or self.agent.done or not self.client.server_is_ready():
             return
-        free = self.concurrency - len(self._in_flight)
-        jobs = self.core.dispatch(free)
+        free = self.concurrency - len(self._goals)
+        jobs = self.core.dispatch(free * self.batch)
         if not jobs:
             return
         msg = JobsCompleted(agent_id=self.agent.agent_id, tick=self.agent.tick,
@@ -120,41 +127,50 @@ class RealJobs:
         msg.header.stamp = self.agent.get_clock().now().to_msg()
         self._pub_started.publish(msg)
         servers = self._servers()
-        for job in jobs:
-            self._in_flight[job.id] = None
-            self._servers_of[job.id] = servers
-            goal = ExecuteJob.Goal(jobs=jobs_to_msg([job]), agent_id=self.agent.agent_id)
+        size = -(-len(jobs) // free)  # the jobs spread over the free slots
+        for start in range(0, len(jobs), size):
+            group = jobs[start:start + size]
+            goal_id = self._next_goal
+            self._next_goal += 1
+            self._goals[goal_id] = [j.id for j in group]
+            for job in group:
+                self._in_flight[job.id] = goal_id
+                self._servers_of[job.id] = servers
+            goal = ExecuteJob.Goal(jobs=jobs_to_msg(group), agent_id=self.agent.agent_id)
             future = self.client.send_goal_async(goal)
-            future.add_done_callback(lambda f, j=job.id: self._on_goal(j, f))
+            future.add_done_callback(lambda f, g=goal_id: self._on_goal(g, f))
 
-    def _on_goal(self, job: int, future: Any) -> None:
-        if job not in self._in_flight:
+    def _on_goal(self, goal_id: int, future: Any) -> None:
+        if goal_id not in self._goals:
             return  # lost already (the worker vanished)
         handle = future.result() if not future.exception() else None
         if handle is None or not handle.accepted:
-            self._lost(job)
+            for job in list(self._goals.get(goal_id, ())):
+                self._lost(job)
             return
-        self._in_flight[job] = handle
-        handle.get_result_async().add_done_callback(lambda f, j=job: self._on_result(j, f))
+        handle.get_result_async().add_done_callback(lambda f, g=goal_id: self._on_result(g, f))
 
-    def _on_result(self, job: int, future: Any) -> None:
-        if job not in self._in_flight:
+    def _on_result(self, goal_id: int, future: Any) -> None:
+        jobs = self._goals.pop(goal_id, None)
+        if jobs is None:
             return
-        del self._in_flight[job]
-        self._servers_of.pop(job, None)
         res = future.result() if not future.exception() else None
-        outcomes = list(res.result.outcomes) if res is not None else []
+        outcomes = {int(o.job_id): o for o in res.result.outcomes} if res is not None else {}
         # aborted (a worker stopping: its jobs CANCELLED) or without an outcome: the
         # execution is lost, the job waits again
-        if res is None or not outcomes or (res.status == GoalStatus.STATUS_ABORTED and all(
-                o.status == JobOutcome.CANCELLED for o in outcomes)):
-            self._requeued(job, self.core.on_outcome(job, None))
-        else:
-            o = outcomes[0]
-            self.core.on_outcome(job, EndedJob(
-                JobRecord(job, 0.0, 0, 0), int(o.status), str(o.reason),
-                str(res.result.worker), int(o.exit_code), stamp_to_ns(o.started),
-                stamp_to_ns(o.finished), int(o.output_bytes)))
+        aborted = res is not None and res.status == GoalStatus.STATUS_ABORTED
+        worker = str(res.result.worker) if res is not None else ''
+        for job in jobs:
+            self._in_flight.pop(job, None)
+            self._servers_of.pop(job, None)
+            o = outcomes.get(job)
+            if o is None or (aborted and o.status == JobOutcome.CANCELLED):
+                self._requeued(job, self.core.on_outcome(job, None))
+            else:
+                self.core.on_outcome(job, EndedJob(
+                    JobRecord(job, 0.0, 0, 0), int(o.status), str(o.reason),
+                    worker, int(o.exit_code), stamp_to_ns(o.started),
+                    stamp_to_ns(o.finished), int(o.output_bytes)))
         if self.agent.done:
             self.report_late()
         self.dispatch()
@@ -171,8 +187,12 @@ class RealJobs:
                          self.agent.get_publishers_info_by_topic(self._status_topic))
 
     def _lost(self, job: int) -> None:
-        self._in_flight.pop(job, None)
+        goal_id = self._in_flight.pop(job, None)
         self._servers_of.pop(job, None)
+        if goal_id is not None and job in self._goals.get(goal_id, ()):
+            self._goals[goal_id].remove(job)
+            if not self._goals[goal_id]:
+                del self._goals[goal_id]
         self._requeued(job, self.core.on_outcome(job, None))
 
     def _requeued(self, job: int, what: str) -> None:

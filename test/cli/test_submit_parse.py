@@ -103,6 +103,22 @@ def test_the_ring_goes_round_and_passes_over_the_silent():
     assert ring.order()[:2] in ([3, 7], [7, 3]) and ring.agents == [0, 3, 5, 7]
 
 
+def test_the_random_spread_draws_every_agent_uniformly_and_is_seeded():
+    import random
+    from collections import Counter
+
+    firsts = [AgentRing([0, 1, 2, 3, 4, 5], random.Random(3)) for _ in range(2)]
+    draws = [[ring.order()[0] for _ in range(6000)] for ring in firsts]
+    assert draws[0] == draws[1]  # the same seed, the same agents
+    counts = Counter(draws[0])
+    assert sorted(counts) == [0, 1, 2, 3, 4, 5]
+    assert all(850 < c < 1150 for c in counts.values()), counts  # 1000 each, ~5 sigma
+    ring = AgentRing([0, 1, 2], random.Random(1))
+    ring.lost(1)
+    order = ring.order()
+    assert order[2] == 1 and sorted(order[:3]) == [0, 1, 2]  # the silent one still last
+
+
 def test_answers_count_accepted_refused_and_duplicates_on_a_retry():
     tally = Tally(keys={'a', 'b', 'c', 'd', 'e'})
     tally.answer(['a', 'b', 'c'], [True, False, False], [11, 0, 0],

@@ -236,3 +236,44 @@ def test_a_worker_sigkilled_and_restarted_loses_its_job_when_the_new_one_comes(
         ex.shutdown()
         for n in (a, client.node):
             n.destroy_node()
+
+
+class BatchWorker(Worker):
+    """Runs every job of a goal; leaves out the last outcome of its first goal (that job's
+    execution is lost: the agent runs it again)."""
+
+    async def execute(self, handle):
+        self.goals.append(handle.request)
+        handle.succeed()
+        now = self.node.get_clock().now().to_msg()
+        jobs = list(handle.request.jobs)
+        if len(self.goals) == 1:
+            jobs = jobs[:-1]
+        return ExecuteJob.Result(worker=self.node.get_name(), outcomes=[JobOutcome(
+            job_id=j.id, key=j.key, status=JobOutcome.SUCCEEDED, exit_code=0, started=now,
+            finished=now, output_bytes=0) for j in jobs])
+
+
+@pytest.mark.timeout(120)
+def test_worker_batch_sends_several_jobs_per_goal_and_requeues_a_missing_outcome(
+        ros_context, tmp_path):
+    ex = SingleThreadedExecutor(context=ros_context)
+    a = agent(ros_context, tmp_path, worker_concurrency=1, worker_batch=5, max_jobs=100)
+    client, worker = Client(ros_context), BatchWorker(ros_context, 0, 'worker_b')
+    for n in (a, client.node, worker.node):
+        ex.add_node(n)
+    try:
+        assert spin_until(ex, a.real.client.server_is_ready, 60.0), 'no worker'
+        answer = client.submit(ex, [submission(f'b{i}', 1.0) for i in range(12)])
+        assert all(answer.accepted)
+        assert spin_until(ex, lambda: len({r.key for r in client.results}) >= 12, 60.0), \
+            f'results for {sorted(r.key for r in client.results)}'
+        sizes = [len(g.jobs) for g in worker.goals]
+        assert max(sizes) == 5 and sum(sizes) == 13, sizes  # 12 jobs, one ran twice
+        assert len(client.results) == 12  # each job ended once
+        assert sorted(r.attempts for r in client.results)[-1] == 2
+        assert len(client.requeued) == 1
+    finally:
+        ex.shutdown()
+        for n in (a, client.node, worker.node):
+            n.destroy_node()
