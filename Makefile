@@ -20,7 +20,7 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml
 
 .PHONY: help setup test test-stress demo colcon-check clean lock bench-sim bench-ros bench-analyze paper \
-	faults soak security-check bench-twin
+	faults soak security-check bench-twin bench-work
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
@@ -32,6 +32,7 @@ help:
 	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
 	@echo 'make bench-analyze bag analysis of 10^6 messages (JSON, also runs/bench/analyze.json)'
 	@echo 'make bench-twin    DDS ensembles against the simulator and the averaged model (JSON, ~25 min)'
+	@echo 'make bench-work    real jobs on sleep workers: consensus vs central dispatcher, stealing, none (JSON, ~20 min)'
 	@echo 'make paper         the paper results as figures and numbers (runs/paper/)'
 	@echo 'make faults        crash, partition, loss, restart and real-job scenarios over DDS (JSON, runs/faults/)'
 	@echo 'make security-check  the keystore against a Fast DDS with DDS Security (Debian 2.9, unpacked)'
@@ -92,6 +93,12 @@ colcon-check: setup
 
 bench-sim: setup
 	OPENBLAS_NUM_THREADS=1 $(PY) bench/bench_sim.py --out runs/bench/sim.json
+
+# Real jobs on six sleep workers over DDS: consensus balancing against no redistribution, a
+# central dispatcher, work stealing and the lower bound; submit latency and throughput.
+# JSON on stdout (a `targets` object), runs/bench/work.{json,png}. About 20 minutes.
+bench-work: setup
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(PY) bench/bench_work.py --out runs/bench/work.json
 
 # The fault scenarios over real DDS (the partition needs root for network namespaces):
 # a JSON table on stdout, runs/faults/faults.{json,md,png}. About 9 minutes.
