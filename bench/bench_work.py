@@ -294,15 +294,16 @@ def main(argv: list[str] | None = None) -> int:
               'steal_vs_consensus_random': ms('steal_random') / ms('consensus_random')}
     lat = extra.get('latency', {}).get('submit_to_start_p50_s', math.nan)
     rate = extra.get('throughput', {}).get('jobs_per_s', math.nan)
+    r, t = ratios, TARGETS
     targets = {
         'consensus_within_1_15x_central_at_agent_0':
-            ratios['consensus_vs_central_at_agent_0'] <= TARGETS['consensus_vs_central_at_agent_0'],
+            r['consensus_vs_central_at_agent_0'] <= t['consensus_vs_central_at_agent_0'],
         'consensus_within_1_10x_central_random':
-            ratios['consensus_vs_central_random'] <= TARGETS['consensus_vs_central_random'],
+            r['consensus_vs_central_random'] <= t['consensus_vs_central_random'],
         'consensus_3x_better_than_none_at_agent_0':
-            ratios['none_vs_consensus_at_agent_0'] >= TARGETS['consensus_vs_none_at_agent_0'],
-        'submit_to_start_p50_under_20_ms': lat < TARGETS['submit_to_start_p50_s'],
-        'zero_cost_jobs_at_least_1000_per_s': rate >= TARGETS['zero_cost_jobs_per_s'],
+            r['none_vs_consensus_at_agent_0'] >= t['consensus_vs_none_at_agent_0'],
+        'submit_to_start_p50_under_20_ms': lat < t['submit_to_start_p50_s'],
+        'zero_cost_jobs_at_least_1000_per_s': rate >= t['zero_cost_jobs_per_s'],
         'every_job_succeeded_once': all(c.get('succeeded') == c.get('accepted') == args.jobs
                                         and not c.get('duplicates') for c in cases),
     }
