@@ -1,11 +1,14 @@
 """lb-launch: run a scenario over DDS, one OS process per agent, and record it.
 
 ``lb-launch CONFIG [--duration S] [--bag DIR] [--agents-per-process K] [--mode paper|jobs]
-[--tick-period P] [--no-redistribution] [--restart | --journal] [--kill NAME@S]
-[--agents LO-HI [--hosts H | --secondary]] [--seed S] [--ledger] [--replicas R [--parallel K]]``
+[--tick-period P] [--no-redistribution] [--balancing consensus|steal] [--restart | --journal]
+[--kill NAME@S] [--agents LO-HI [--hosts H | --secondary]] [--seed S] [--ledger]
+[--replicas R [--parallel K]]``
 starts the agents (``load_agent``; with K > 1, ``agent_host`` with K agents per process), the
 ``topology_manager``, the ``job_source`` and, with ``--bag``, the ``bag_recorder``, each with
-the command line ``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed). With
+the command line ``ros2 run lb_consensus <exe> --ros-args ...`` would use (printed).
+``--balancing steal`` makes every agent balance by work stealing instead of the protocol
+(jobs mode; docs/workers.md). With
 ``--restart`` every agent and the job source journal their state (``journal_dir``) and one
 that dies is started again from it (``--journal``: journals, no restarts); ``--kill NAME@S``
 SIGKILLs child NAME S seconds after tick 0 (a crash on purpose); ``--fault-drop`` /
@@ -115,6 +118,10 @@ def options() -> Parser:
                         'or sleep)')
     parser.add_argument('--no-redistribution', action='store_true',
                         help='the baseline: agents serve only their own jobs')
+    parser.add_argument('--balancing', choices=('consensus', 'steal'), default='consensus',
+                        help="'consensus' (the local voting protocol) or 'steal' (work "
+                        'stealing: an agent about to idle pulls from its most loaded '
+                        'neighbour; jobs mode)')
     parser.add_argument('--restart', action='store_true',
                         help='journal every agent and the job source; restart one that dies')
     parser.add_argument('--journal', action='store_true',
@@ -206,6 +213,9 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
                         ('--fault-duplicate', args.fault_duplicate)):
         if not 0.0 <= value < 1.0:
             raise LaunchError(f'{flag}: {value} is not in [0, 1)')
+    if args.balancing == 'steal' and (args.mode or scenario.protocol.mode) != 'jobs':
+        raise LaunchError("--balancing: 'steal' is not allowed in the paper mode; expected "
+                          'the jobs mode (--mode jobs or the scenario\'s)')
     if args.duration is not None and args.duration <= 0:
         raise LaunchError(f'--duration: {args.duration} is not > 0')
     if args.seed is not None and args.seed < 0:
@@ -308,7 +318,8 @@ def _run(args: argparse.Namespace) -> int:
              params_file=(logs / 'params.yaml').resolve(),
              user_params=[f.resolve() for f in args.params_file],
              parameter_services=scenario.n <= MAX_PARAMETER_SERVICES,
-             executor=args.executor, worker_concurrency=args.worker_concurrency)
+             executor=args.executor, worker_concurrency=args.worker_concurrency,
+             balancing=args.balancing)
     p.write_parameters(logs / 'params.yaml', f'the parameters of the run {scenario.name}, '
                        f'written by lb-launch')
     kills = _parse_kills(args.kill, list(p.commands))

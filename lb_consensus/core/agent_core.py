@@ -21,6 +21,12 @@ report for tick t + 1, as in the paper's model and the simulator (docs/theory.md
    transfers resent; then the agent serves p_i from the FIFO head. With a journal the node
    commits here, before any of the tick's transfers, acknowledgements or completions leave.
 
+Balancing ``steal`` (work stealing, the decentralised baseline) replaces the local voting
+flows of phase 2: an agent whose work is about to run out (waiting and running work below
+``STEAL_LOOKAHEAD`` ticks of its productivity) sends one pull to the open in-neighbour with
+the largest measured queue, for half the difference (the giver rounds up to a whole job);
+at most one steal is outstanding, retried after ``retry_ticks`` without jobs received.
+
 Exactly once. A transfer leaves the queue into ``pending`` (still this agent's) until the
 receiver acknowledges it; it is resent every ``retry_ticks`` until then. The receiver applies
 each (sender, transfer_id) once and acknowledges every copy; the sender's ``acked_below``
@@ -47,7 +53,10 @@ from lb_consensus.core.scenario import (Mode, NoiseKind, Scenario, ScenarioError
 
 __all__ = ['AgentConfig', 'AgentCore', 'AgentQueue', 'JobRecord', 'Ack', 'EndedJob',
            'OutTransfer', 'TickActions', 'MeasurementRefused', 'Tuning', 'job_data',
-           'job_from_data']
+           'job_from_data', 'BALANCING', 'STEAL_LOOKAHEAD']
+
+BALANCING = ('consensus', 'steal')  # AgentConfig.balancing: local voting, or work stealing
+STEAL_LOOKAHEAD = 2.0  # ticks of its own productivity: with less work left, an agent steals
 
 
 class JobRecord(NamedTuple):
@@ -239,6 +248,8 @@ class AgentConfig:
     retry_ticks: int = 3
     seed: int = 0
     redistribution: bool = True  # False: the paper's baseline, every agent serves its own jobs
+    # 'consensus' (the local voting flows) or 'steal' (work stealing, jobs mode): BALANCING
+    balancing: str = 'consensus'
     # every agent's productivity, from the scenario (empty: unknown, not checked): a
     # neighbour's LoadStamped must claim its own, and a pull is capped with the requester's
     productivities: tuple[float, ...] = ()
@@ -433,6 +444,13 @@ class AgentCore:
         self._ended: list[EndedJob] = []
         self._tick_now = 0
         self.stopping = False  # a planned shutdown: submissions are refused
+        if cfg.balancing not in BALANCING:
+            raise ValueError(f'balancing: {cfg.balancing!r} is not allowed; expected one of '
+                             f'{", ".join(BALANCING)}')
+        # work stealing: the tick of the outstanding steal (None: none) and the jobs
+        # received when it left (more since: it was answered)
+        self._steal_tick: int | None = None
+        self._steal_received = 0
 
     # -- durability: everything a restarted agent needs, as plain data ----------------------
 
@@ -856,7 +874,9 @@ class AgentCore:
         self.counters['measurements_used'] += len(used)
         own = self._own_snapshot + protocol.noise(self.rng, cfg.noise, cfg.sigma_own, ())
         y_own = own / self.p
-        if used and cfg.redistribution and not self.stopping:
+        if used and cfg.redistribution and not self.stopping and cfg.balancing == 'steal':
+            self._steal(t, used, out)
+        elif used and cfg.redistribution and not self.stopping:
             p_nb = np.array([m.productivity for _, m in used])
             q_nb = np.array([m.queue for _, m in used])
             q_nb = q_nb + protocol.noise(self.rng, cfg.noise, cfg.sigma_neighbor, len(used))
@@ -878,6 +898,32 @@ class AgentCore:
                 self.fluid_q = max(q, 0.0)
         return out
 
+    def _steal(self, t: int, used: list[tuple[int, _Measurement]], out: TickActions) -> None:
+        """Work stealing in the step of tick t: with less than ``STEAL_LOOKAHEAD`` ticks of
+        work left (waiting, received and running), one pull from the in-neighbour with the
+        largest measured queue q_j, for (q_j - q_i) / 2 when q_j exceeds q_i by more than
+        the noise (4 sigma); one outstanding at a time, again after ``retry_ticks`` ticks
+        in which no job came."""
+        cfg = self.cfg
+        if cfg.mode != 'jobs':
+            return
+        if self._steal_tick is not None:
+            if self.counters['jobs_received'] > self._steal_received:
+                self._steal_tick = None  # answered
+            elif t - self._steal_tick < cfg.retry_ticks:
+                return
+        own = self.queue_length
+        if own >= STEAL_LOOKAHEAD * self.p:
+            return
+        q_nb = np.array([m.queue for _, m in used])
+        q_nb = q_nb + protocol.noise(self.rng, cfg.noise, cfg.sigma_neighbor, len(used))
+        k = int(np.argmax(q_nb))
+        if q_nb[k] - own <= 4 * cfg.sigma_neighbor:
+            return
+        out.control = float(q_nb[k] - own) / 2
+        out.requests.append((used[k][0], out.control))
+        self._steal_tick, self._steal_received = t, self.counters['jobs_received']
+
     def finish(self, t: int, out: TickActions) -> TickActions:
         """Phase 3 of tick t: serve the pulls heard (this tick's, from the neighbours'
         ``step``), resend what is unacknowledged, serve the queue. Adds to ``out``."""
@@ -891,7 +937,8 @@ class AgentCore:
             if work > cap:
                 self.counters['requests_capped'] += 1
                 work = cap
-            if cfg.mode == 'jobs' and self._push(requester, work, t, out):
+            if cfg.mode == 'jobs' and self._push(requester, work, t, out,
+                                                 round_up=cfg.balancing == 'steal'):
                 self.counters['requests_served'] += 1
         self._requests.clear()
         self._seen_requests = {k for k in self._seen_requests if k[1] >= t - 4}
@@ -910,16 +957,20 @@ class AgentCore:
         """The most a pull from ``requester`` can ask under the protocol: its flow
         alpha p_i b_ij (y_j - y_i) is at most alpha p_i b_ij y_j, with y_j what it may have
         measured of this agent (its largest recent queue, plus noise at 4 sigma)."""
+        q = max(self._own_recent, default=self._own_snapshot)
+        if self.cfg.balancing == 'steal':  # a steal asks at most half of what it measured
+            return (q + 4 * self.cfg.sigma_neighbor) / 2
         if not self.cfg.productivities:
             return math.inf
         p_i = self.cfg.productivities[requester]
         b = float(protocol.edge_weights(self.cfg.weights, self.p, p_i))
-        q = max(self._own_recent, default=self._own_snapshot)
         return step * p_i * b * (q + 4 * self.cfg.sigma_neighbor) / self.p
 
-    def _push(self, receiver: int, work: float, t: int, out: TickActions) -> bool:
-        # only the jobs mode moves work between agents (the fluid mode changes q_i alone)
-        jobs = self.queue.take(work, t, float(self.rng.random()))
+    def _push(self, receiver: int, work: float, t: int, out: TickActions, *,
+              round_up: bool = False) -> bool:
+        # only the jobs mode moves work between agents (the fluid mode changes q_i alone);
+        # ``round_up`` (a steal): the job that does not fit goes too, so at least one moves
+        jobs = self.queue.take(work, t, 0.0 if round_up else float(self.rng.random()))
         if not jobs:
             return False
         tid = self._next_tid

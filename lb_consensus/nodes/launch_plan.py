@@ -136,7 +136,7 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          start: Start | None = Start(), run_namespace: str = '',
          params_file: Path | None = None, user_params: Sequence[Path] = (),
          parameter_services: bool = True, executor: str = 'simulated',
-         worker_concurrency: int = 1) -> Plan:
+         worker_concurrency: int = 1, balancing: str = 'consensus') -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
@@ -149,13 +149,16 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     ``executor``: 'simulated' (the agents serve p_i per tick), 'action' (they dispatch to
     workers that the user starts, docs/workers.md) or 'sleep' (action, and a
     ``sleep_worker`` per agent, ``worker_<i>``, of speed p_i / tick_period: work units per
-    second matching the agent's productivity).
+    second matching the agent's productivity). ``balancing``: every agent's 'consensus'
+    (the protocol) or 'steal' (work stealing).
     """
     ns = namespace(run_namespace)
     run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
                            'tick_period': float(tick_period)}
     if not redistribution:
         run['redistribution'] = False
+    if balancing != 'consensus':
+        run['balancing'] = balancing
     if journal is not None:
         run['journal_dir'] = str(journal)
     run.update({k: float(v) for k, v in (('fault_drop', faults[0]),

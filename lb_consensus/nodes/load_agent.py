@@ -17,7 +17,9 @@ scenario (path of a scenario YAML; then agent_id is all it needs) | agent_id (in
 mode ('' = the scenario's, 'paper' or 'jobs') | tick_period (s) | ticks (0 = until stopped) |
 wait_for_start (bool: tick 0 comes from the launcher's RunControl on lb/control; otherwise
 the agent starts by itself once its neighbours are discovered, or after discovery_timeout) |
-retry_ticks | summary (print one JSON line at exit).
+retry_ticks | summary (print one JSON line at exit) | balancing ('consensus': the local voting
+flows; 'steal': work stealing, jobs mode: an agent about to idle pulls from its most loaded
+in-neighbour, agent_core).
 Without a scenario file: neighbors (int[]), productivity, initial_queue, and the protocol's
 alpha and weights describe a one-agent view (links always open, no noise or delay).
 The /diagnostics thresholds diag_late_fraction, diag_latency_fraction, diag_max_retries and
@@ -47,8 +49,8 @@ from rclpy.parameter import Parameter
 from rcl_interfaces.msg import ParameterDescriptor
 
 from lb_consensus.core import workload
-from lb_consensus.core.agent_core import AgentConfig, AgentCore, EndedJob, JobRecord, \
-    MeasurementRefused, TickActions, Tuning
+from lb_consensus.core.agent_core import AgentConfig, AgentCore, BALANCING, EndedJob, \
+    JobRecord, MeasurementRefused, TickActions, Tuning
 from lb_consensus.core.journal import Journal, JournalError
 from lb_consensus.core.realjobs import EXECUTORS
 from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
@@ -170,6 +172,11 @@ class LoadAgent(Node):
         redistribution = self._param('redistribution', True, 'apply the protocol (false: the '
                                      'baseline without redistribution); run-wide changes: '
                                      'lb-param tune', bool)
+        self.balancing = self._param('balancing', 'consensus', "'consensus' (local voting) or "
+                                     "'steal' (work stealing, jobs mode)", str)
+        if self.balancing not in BALANCING:
+            raise ParameterError(f'parameter balancing: {self.balancing!r} is not allowed; '
+                                 "expected 'consensus' or 'steal'")
         journal_dir = self._param('journal_dir', '', 'directory of the durable journal '
                                   '(empty: none); a restarted agent resumes from it', str)
         # injected faults on the exactly-once messages it receives (no netem here)
@@ -211,10 +218,13 @@ class LoadAgent(Node):
             if not path:  # a one-agent view: the neighbours' productivities are not known
                 cfg = dataclasses.replace(cfg, productivities=())
             cfg = dataclasses.replace(cfg, executor=self.executor_kind,
-                                      max_attempts=self.max_attempts)
+                                      max_attempts=self.max_attempts, balancing=self.balancing)
         except ScenarioError as err:
             raise ParameterError(str(err)) from None
         self.mode = cfg.mode
+        if cfg.balancing == 'steal' and cfg.mode != 'jobs':
+            raise ParameterError("parameter balancing: 'steal' is not allowed in the "
+                                 f"{cfg.mode!r} mode; expected the jobs mode")
         self.core = AgentCore(cfg, initial_jobs=initial_records(self.scenario, self.agent_id)
                               if cfg.mode == 'jobs' else [],
                               initial_queue=self.scenario.agents.initial_queue[self.agent_id])
