@@ -5,6 +5,8 @@ them over the links (they pull, agent 0 and the agents that stole answer) and
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import time
@@ -12,6 +14,7 @@ import time
 import pytest
 
 from conftest import reaped, REPO, VENV_BIN
+from lb_consensus.cli import launch as launch_cli
 
 pytest.importorskip('rclpy')
 
@@ -60,3 +63,40 @@ def test_jobs_submitted_to_one_agent_are_stolen_by_the_others(ros_env, tmp_path)
     assert sum(ran.values()) == JOBS
     # agent 5 hears agent 0 only: it steals first; the steals go on round the ring
     assert sum(v for a, v in ran.items() if a != 0) > 0 and ran.get(5, 0) > 0, ran
+
+
+@pytest.mark.parametrize('params, expect', [
+    (['-p', 'balancing:=central'], "parameter balancing: 'central' is not allowed; expected "
+     "'consensus' or 'steal'"),
+    (['-p', 'balancing:=steal', '-p', 'mode:=paper'],
+     "parameter balancing: 'steal' is not allowed in the 'paper' mode; expected the jobs"),
+])
+def test_a_bad_balancing_parameter_is_one_line(ros_env, params, expect):
+    proc = subprocess.Popen(
+        [str(VENV_BIN / 'load_agent'), '--ros-args', '-p', 'agent_id:=2', '-p',
+         f'scenario:={REPO / "config" / "six_node_real.yaml"}', '-p', 'wait_for_start:=true',
+         *params], env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 2, (out, err)
+    assert expect in err and err.strip().count('\n') == 0 and 'Traceback' not in err, err
+
+
+@pytest.mark.parametrize('argv, needle', [
+    (['six_node.yaml', '--balancing', 'steal'], "--balancing: 'steal' is not allowed in the "
+     'paper mode'),
+    (['six_node_real.yaml', '--balancing', 'central'], "--balancing: invalid choice: "
+     "'central'"),
+])
+def test_lb_launch_bad_balancing_is_one_line(tmp_path, argv, needle):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = launch_cli.main([str(REPO / 'config' / argv[0]), '--bag', str(tmp_path / 'bag'),
+                                *argv[1:]])
+    lines = [ln for ln in err.getvalue().splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and needle in lines[0], err.getvalue()
+    assert not (tmp_path / 'bag').exists()  # nothing was started
