@@ -22,7 +22,8 @@ hears everyone, then publishes the RunControl that fixes tick 0 half a second ah
 node ticks at start + t * period on its own clock. ``--namespace NS`` puts the whole run
 under NS. ``--central`` (with ``--executor sleep`` or ``action``) runs the benchmark's baseline
 instead of the agents: the ``central_dispatcher`` (one queue, nodes/central_dispatcher.py) and
-the workers, for the run's ticks, with no topology manager, job source or coordinator.
+the workers, for the run's ticks, with no topology manager, job source or coordinator (and
+no bag: ``--bag DIR`` only places the logs in DIR.logs).
 ``--seed S`` runs the scenario with the seed S instead of its own: lb-launch writes
 the scenario with ``seed: S`` into the logs (``scenario.yaml``, the rest of the text as it
 was) and every node reads that file, so the RunControl, and the bag, carry the seed the run
@@ -250,17 +251,18 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
 
 
 def _check_central(args: argparse.Namespace) -> None:
-    """--central: workers to dispatch to, one host, no bag (lb-submit --wait measures)."""
+    """--central: workers to dispatch to, one host and process (lb-submit --wait measures;
+    a --bag is not recorded, its DIR.logs has the logs)."""
     if args.executor == 'simulated':
         raise LaunchError("--central: --executor simulated is not allowed; expected sleep "
                           "(a sleep_worker per agent) or action (workers you start)")
-    for flag, given in (('--bag', args.bag is not None), ('--journal', args.journal),
+    for flag, given in (('--journal', args.journal), ('--ledger', args.ledger),
                         ('--agents', bool(args.agents)), ('--secondary', args.secondary),
                         ('--hosts', args.hosts != 1), ('--replicas', args.replicas is not None),
                         ('--agents-per-process', args.agents_per_process != 1)):
         if given:
             raise LaunchError(f'--central: {flag} is not allowed with the central dispatcher '
-                              '(one process, no bag; lb-submit --wait reports the results)')
+                              '(one process; lb-submit --wait reports the results)')
 
 
 def _check_params_file(path: Path) -> None:
@@ -323,6 +325,10 @@ def _run(args: argparse.Namespace) -> int:
     bag = args.bag.resolve() if args.bag else None
     logs = (bag.parent / f'{bag.name}.logs') if bag else Path('runs/launch') / scenario.name
     logs.mkdir(parents=True, exist_ok=True)
+    if args.central and bag is not None:
+        print(f'lb-launch: --central: no bag is recorded (the dispatcher talks to the workers '
+              f'only; its summary counts the messages); logs in {logs}')
+        bag = None
     config, scenario = _seeded(args.config.resolve(), scenario, args.seed, logs,
                                args.workload_seed)
     journal = (logs / 'journal').resolve() if args.restart or args.journal else None

@@ -2,7 +2,7 @@
 sleep workers at the paper's productivities and the central dispatcher), ``lb-submit --wait
 --json`` of 60 jobs: every job succeeds once, every worker runs some, the fastest worker's
 share of the work is near its share of the speed, and the dispatcher's summary counts one
-goal per job."""
+goal per job (as the benchmark runs it: its --bag only places the logs)."""
 
 from __future__ import annotations
 
@@ -39,10 +39,11 @@ def test_central_dispatcher_runs_every_job_once_in_speed_shares(ros_env, ros_con
     jobs.write_text(''.join(json.dumps({'key': f'c{k:02d}', 'cost': COST}) + '\n'
                             for k in range(JOBS)))
     log = tmp_path / 'launch.log'
-    logs = tmp_path / 'runs' / 'launch' / 'six_node_real'
+    logs = tmp_path / 'bag.logs'  # --bag: no bag (the dispatcher records none), its logs
     with open(log, 'w') as sink, reaped(subprocess.Popen(
             [str(VENV_BIN / 'lb-launch'), str(REPO / 'config' / 'six_node_real.yaml'),
-             '--executor', 'sleep', '--central', '--duration', '40'], env=ros_env,
+             '--executor', 'sleep', '--central', '--duration', '40', '--bag',
+             str(tmp_path / 'bag')], env=ros_env,
             cwd=tmp_path, stdout=sink, stderr=subprocess.STDOUT, text=True)) as launch:
         # every worker discovered first, so that the shares are the speeds' (not who came up
         # first)
@@ -77,15 +78,16 @@ def test_central_dispatcher_runs_every_job_once_in_speed_shares(ros_env, ros_con
     assert counts['jobs'] == counts['succeeded'] == counts['goals'] == JOBS, counts
     assert counts['waiting'] == counts['in_flight'] == counts['requeued'] == 0, counts
     assert counts['messages'] >= 5 * JOBS, counts
-    assert 'central_dispatcher: jobs=60' in text
+    assert 'central_dispatcher: jobs=60' in text and 'no bag is recorded' in text
+    assert not (tmp_path / 'bag').exists()
 
 
 @pytest.mark.parametrize('argv, needle', [
     ([], '--central: --executor simulated is not allowed'),
-    (['--executor', 'sleep', '--bag', 'BAG'], '--central: --bag is not allowed'),
+    (['--executor', 'sleep', '--journal'], '--central: --journal is not allowed'),
     (['--executor', 'sleep', '--agents', '0-2'], '--central: --agents is not allowed'),
     (['--executor', 'sleep', '--replicas', '2', '--bag', 'BAG'],
-     '--central: --bag is not allowed'),
+     '--central: --replicas is not allowed'),
 ])
 def test_central_bad_options_are_one_line(tmp_path, argv, needle, capsys):
     from lb_consensus.cli import launch
