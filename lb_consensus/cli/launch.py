@@ -10,7 +10,9 @@ the command line ``ros2 run lb_consensus <exe> --ros-args ...`` would use (print
 that dies is started again from it (``--journal``: journals, no restarts); ``--kill NAME@S``
 SIGKILLs child NAME S seconds after tick 0 (a crash on purpose); ``--fault-drop`` /
 ``--fault-duplicate`` make the agents lose or double incoming transfers, requests and
-acknowledgements. Several hosts: each runs
+acknowledgements; ``--productivity measured`` (with ``--executor action`` or ``sleep``) has
+every agent use and publish the p_i measured from its worker's completions (docs/workers.md).
+Several hosts: each runs
 one launcher with its share of the agents (``--agents``) and its own topology manager (they
 all draw the same links from the seed); the primary also runs the job source and starts the
 run, the others (``--secondary``) wait for its RunControl. The ``run_coordinator`` it starts
@@ -113,6 +115,10 @@ def options() -> Parser:
     parser.add_argument('--worker-concurrency', type=int, default=1, metavar='C',
                         help='jobs each agent runs on its worker at once (executor action '
                         'or sleep)')
+    parser.add_argument('--productivity', choices=('configured', 'measured'),
+                        default='configured', help="the p_i agents use and publish: the "
+                        "scenario's, or measured from their workers' completions (executor "
+                        'action or sleep; docs/workers.md)')
     parser.add_argument('--no-redistribution', action='store_true',
                         help='the baseline: agents serve only their own jobs')
     parser.add_argument('--restart', action='store_true',
@@ -200,6 +206,9 @@ def _check(args: argparse.Namespace) -> tuple[Scenario, int, list[int] | None]:
     if args.worker_concurrency < 1:
         raise LaunchError(f'--worker-concurrency: {args.worker_concurrency} is not allowed; '
                           'expected an integer >= 1')
+    if args.productivity == 'measured' and args.executor == 'simulated':
+        raise LaunchError("--productivity: 'measured' is not allowed with --executor "
+                          "simulated; expected --executor action or sleep (workers to measure)")
     if args.tick_period <= 0 or args.agents_per_process < 1:
         raise LaunchError('--tick-period must be > 0 and --agents-per-process >= 1')
     for flag, value in (('--fault-drop', args.fault_drop),
@@ -308,7 +317,8 @@ def _run(args: argparse.Namespace) -> int:
              params_file=(logs / 'params.yaml').resolve(),
              user_params=[f.resolve() for f in args.params_file],
              parameter_services=scenario.n <= MAX_PARAMETER_SERVICES,
-             executor=args.executor, worker_concurrency=args.worker_concurrency)
+             executor=args.executor, worker_concurrency=args.worker_concurrency,
+             productivity=args.productivity)
     p.write_parameters(logs / 'params.yaml', f'the parameters of the run {scenario.name}, '
                        f'written by lb-launch')
     kills = _parse_kills(args.kill, list(p.commands))

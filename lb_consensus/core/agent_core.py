@@ -41,6 +41,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from lb_consensus.core import protocol
+from lb_consensus.core.productivity import ProductivityEstimator
 from lb_consensus.core.realjobs import check_submission, job_id, Limits
 from lb_consensus.core.scenario import (Mode, NoiseKind, Scenario, ScenarioError, StepKind,
                                         WeightRule)
@@ -246,6 +247,14 @@ class AgentConfig:
     # 'action' (a worker node: ``dispatch`` / ``on_outcome``, see core.realjobs)
     executor: str = 'simulated'
     max_attempts: int = 3  # executions of a real job before it fails (a lost worker)
+    # where p_i comes from: 'configured' (the scenario's) or 'measured' (with the action
+    # executor: core.productivity's estimate from the worker's completions, over the last
+    # productivity_window ticks); with 'measured' a neighbour's productivity is accepted
+    # within a factor productivity_tolerance of the scenario's (and the estimate clamped so)
+    productivity_source: str = 'configured'
+    productivity_window: int = 20
+    productivity_tolerance: float = 4.0
+    tick_period: float = 0.1  # seconds per tick: a job's run time in ticks
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, agent_id: int, *, mode: Mode | None = None,
@@ -433,6 +442,12 @@ class AgentCore:
         self._ended: list[EndedJob] = []
         self._tick_now = 0
         self.stopping = False  # a planned shutdown: submissions are refused
+        # measured productivity (core.productivity): self.p follows it from each finish
+        self.estimator: ProductivityEstimator | None = None
+        if cfg.productivity_source == 'measured' and cfg.executor == 'action':
+            self.estimator = ProductivityEstimator(cfg.productivity,
+                                                   window=cfg.productivity_window,
+                                                   tolerance=cfg.productivity_tolerance)
 
     # -- durability: everything a restarted agent needs, as plain data ----------------------
 
@@ -456,6 +471,8 @@ class AgentCore:
             'real': {'keys': sorted(self._keys), 'next_seq': self._next_seq,
                      'running': [[job_data(j), t] for j, t in self._running.values()],
                      'ended': [e.data() for e in self._ended]},
+            'productivity': None if self.estimator is None else
+            {'p': self.p, 'estimator': self.estimator.snapshot()},
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
@@ -493,6 +510,10 @@ class AgentCore:
             self._running = {}
             for data, _ in real['running']:
                 self._requeue(job_from_data(data), self._finished)
+        measured = snap.get('productivity')  # a journal of a configured-p run has none
+        if measured and self.estimator is not None:
+            self.estimator.restore(measured['estimator'])
+            self.p = self.estimator.value
 
     # -- what the agent holds ---------------------------------------------------------------
 
@@ -562,14 +583,41 @@ class AgentCore:
             reason = f'queue_length {queue!r} is not a finite number >= 0'
         elif not (math.isfinite(productivity) and productivity > 0):
             reason = f'productivity {productivity!r} is not a finite number > 0'
-        elif self.cfg.productivities and not math.isclose(
-                productivity, self.cfg.productivities[topic_agent], rel_tol=1e-9):
-            reason = (f'productivity {productivity!r} of agent {topic_agent} is not the '
-                      f"scenario's {self.cfg.productivities[topic_agent]!r}")
+        elif self.cfg.productivities:
+            reason = self._check_productivity(topic_agent, productivity)
         if reason is not None:
             self.counters['measurements_refused'] += 1
             raise MeasurementRefused(reason)
         self._heard[topic_agent].append(_Measurement(tick, queue, productivity, stamp_ns))
+
+    def _check_productivity(self, j: int, productivity: float) -> str | None:
+        """Why a neighbour's claimed productivity is refused (None: it is not): the
+        scenario's exactly, or with measured productivities within a factor
+        ``productivity_tolerance`` of it."""
+        p_s = self.cfg.productivities[j]
+        if self.cfg.productivity_source != 'measured':
+            if math.isclose(productivity, p_s, rel_tol=1e-9):
+                return None
+            return f"productivity {productivity!r} of agent {j} is not the scenario's {p_s!r}"
+        tol = self.cfg.productivity_tolerance
+        lo, hi = p_s / tol, p_s * tol
+        if lo * (1 - 1e-9) <= productivity <= hi * (1 + 1e-9):
+            return None
+        return (f'productivity {productivity!r} of agent {j} is outside [{lo:.6g}, '
+                f"{hi:.6g}] (the scenario's {p_s!r} within a factor {tol:g})")
+
+    def neighbour_p(self, j: int) -> float | None:
+        """What this agent takes as agent j's productivity: the scenario's (None: not
+        known), or with measured productivities the last one heard from j, else the most j
+        may claim (the scenario's times the tolerance: the caps stay upper bounds)."""
+        if not self.cfg.productivities:
+            return None
+        if self.cfg.productivity_source != 'measured':
+            return self.cfg.productivities[j]
+        heard = self._heard.get(j)
+        if heard:
+            return heard[-1].productivity
+        return self.cfg.productivities[j] * self.cfg.productivity_tolerance
 
     def on_topology(self, tick: int, sources: Iterable[int] | np.ndarray,
                     targets: Iterable[int] | np.ndarray) -> None:
@@ -712,6 +760,9 @@ class AgentCore:
         record = entry[0]
         if ended is not None:
             self._ended.append(ended._replace(job=record))
+            if self.estimator is not None and ended.status == 0 and ended.started_ns:
+                run_ticks = (ended.finished_ns - ended.started_ns) / 1e9 / self.cfg.tick_period
+                self.estimator.observe(self._tick_now, record.complexity, run_ticks)
             return 'ended'
         return self._requeue(record, self._tick_now)
 
@@ -741,8 +792,7 @@ class AgentCore:
         if not targets or self.cfg.mode != 'jobs':
             return 0
         keep_head = False  # a job in the simulated service moves too (its work restarts)
-        prod = self.cfg.productivities
-        weights = [prod[j] if prod else 1.0 for j in targets]
+        weights = [self.neighbour_p(j) or 1.0 for j in targets]
         sent = 0
         total = self.queue.work - (self.queue.head_remaining if keep_head else 0.0)
         for k, (j, w) in enumerate(zip(targets, weights)):
@@ -898,6 +948,8 @@ class AgentCore:
         out.transfers.extend(self._retries(t))
         self._merge_inbox(t)
         self._serve(out)
+        if self.estimator is not None:
+            self.p = self.estimator.value  # the next tick's loads and step use it
         self._finished = t
         return out
 
@@ -910,9 +962,9 @@ class AgentCore:
         """The most a pull from ``requester`` can ask under the protocol: its flow
         alpha p_i b_ij (y_j - y_i) is at most alpha p_i b_ij y_j, with y_j what it may have
         measured of this agent (its largest recent queue, plus noise at 4 sigma)."""
-        if not self.cfg.productivities:
+        p_i = self.neighbour_p(requester)
+        if p_i is None:
             return math.inf
-        p_i = self.cfg.productivities[requester]
         b = float(protocol.edge_weights(self.cfg.weights, self.p, p_i))
         q = max(self._own_recent, default=self._own_snapshot)
         return step * p_i * b * (q + 4 * self.cfg.sigma_neighbor) / self.p

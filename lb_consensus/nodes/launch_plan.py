@@ -136,7 +136,7 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          start: Start | None = Start(), run_namespace: str = '',
          params_file: Path | None = None, user_params: Sequence[Path] = (),
          parameter_services: bool = True, executor: str = 'simulated',
-         worker_concurrency: int = 1) -> Plan:
+         worker_concurrency: int = 1, productivity: str = 'configured') -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
@@ -149,7 +149,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     ``executor``: 'simulated' (the agents serve p_i per tick), 'action' (they dispatch to
     workers that the user starts, docs/workers.md) or 'sleep' (action, and a
     ``sleep_worker`` per agent, ``worker_<i>``, of speed p_i / tick_period: work units per
-    second matching the agent's productivity).
+    second matching the agent's productivity). ``productivity``: 'measured' has every agent
+    estimate its p_i from its worker's completions (``productivity_source``).
     """
     ns = namespace(run_namespace)
     run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
@@ -165,6 +166,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     if executor != 'simulated':
         run['executor'] = 'action'
         run['worker_concurrency'] = int(worker_concurrency)
+        if productivity != 'configured':
+            run['productivity_source'] = productivity
     p = Plan()
     p.parameters[ALL_NODES] = run
     if bag is not None:

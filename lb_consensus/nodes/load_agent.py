@@ -17,7 +17,10 @@ scenario (path of a scenario YAML; then agent_id is all it needs) | agent_id (in
 mode ('' = the scenario's, 'paper' or 'jobs') | tick_period (s) | ticks (0 = until stopped) |
 wait_for_start (bool: tick 0 comes from the launcher's RunControl on lb/control; otherwise
 the agent starts by itself once its neighbours are discovered, or after discovery_timeout) |
-retry_ticks | summary (print one JSON line at exit).
+retry_ticks | summary (print one JSON line at exit) | productivity_source ('configured':
+the scenario's p_i; 'measured': estimated from the worker's completions, executor action
+only, core/productivity.py) | productivity_window (ticks, >= 1) | productivity_tolerance
+(a factor >= 1: with measured p a neighbour's productivity within it of the scenario's).
 Without a scenario file: neighbors (int[]), productivity, initial_queue, and the protocol's
 alpha and weights describe a one-agent view (links always open, no noise or delay).
 The /diagnostics thresholds diag_late_fraction, diag_latency_fraction, diag_max_retries and
@@ -50,6 +53,7 @@ from lb_consensus.core import workload
 from lb_consensus.core.agent_core import AgentConfig, AgentCore, EndedJob, JobRecord, \
     MeasurementRefused, TickActions, Tuning
 from lb_consensus.core.journal import Journal, JournalError
+from lb_consensus.core.productivity import SOURCES
 from lb_consensus.core.realjobs import EXECUTORS
 from lb_consensus.nodes.common import declare, mode_parameter, ns_to_stamp, ParameterError, \
     ParameterRecord, RunClock, run_node, stamp_to_ns
@@ -187,6 +191,7 @@ class LoadAgent(Node):
                                  "expected 'simulated' or 'action'")
         self.max_attempts = self._param('max_attempts', 3, 'executions of a real job before '
                                         'it fails (lost workers)', int, minimum=1)
+        self._productivity_parameters()
         self.drain_timeout = self._param('drain_timeout', 30.0, 'seconds a planned shutdown '
                                          '(SIGTERM) waits for its hand-off to be '
                                          'acknowledged and its running jobs to end', float,
@@ -195,6 +200,27 @@ class LoadAgent(Node):
         self._fault_rng = np.random.default_rng([self.agent_id, 4242])
         self.faults = {'dropped': 0, 'duplicated': 0}
         return path, mode, retry, redistribution, journal_dir
+
+    def _productivity_parameters(self) -> None:
+        """Where p_i comes from (core.productivity): the scenario's, or measured from the
+        worker's completions (executor action only)."""
+        self.productivity_source = self._param(
+            'productivity_source', 'configured', "p_i used and published: 'configured' (the "
+            "scenario's) or 'measured' (from the worker's completions; executor action)", str)
+        if self.productivity_source not in SOURCES:
+            raise ParameterError(f'parameter productivity_source: {self.productivity_source!r} '
+                                 "is not allowed; expected 'configured' or 'measured'")
+        if self.productivity_source == 'measured' and self.executor_kind != 'action':
+            raise ParameterError("parameter productivity_source: 'measured' is not allowed "
+                                 f"with executor {self.executor_kind!r}; expected executor "
+                                 "'action' (a worker to measure)")
+        self.productivity_window = self._param(
+            'productivity_window', 20, 'ticks of completions the measured p_i averages over',
+            int, minimum=1)
+        self.productivity_tolerance = self._param(
+            'productivity_tolerance', 4.0, "measured p: a neighbour's productivity is accepted "
+            "within this factor of the scenario's (and the own estimate clamped so)", float,
+            minimum=1.0)
 
     def _load_scenario(self, path: str) -> Scenario:
         try:
@@ -211,7 +237,11 @@ class LoadAgent(Node):
             if not path:  # a one-agent view: the neighbours' productivities are not known
                 cfg = dataclasses.replace(cfg, productivities=())
             cfg = dataclasses.replace(cfg, executor=self.executor_kind,
-                                      max_attempts=self.max_attempts)
+                                      max_attempts=self.max_attempts,
+                                      productivity_source=self.productivity_source,
+                                      productivity_window=self.productivity_window,
+                                      productivity_tolerance=self.productivity_tolerance,
+                                      tick_period=self.tick_period)
         except ScenarioError as err:
             raise ParameterError(str(err)) from None
         self.mode = cfg.mode
@@ -405,6 +435,7 @@ class LoadAgent(Node):
         if not self.wait_for_start or self.clock is not None:
             return
         self.tick_period = float(msg.tick_period) or self.tick_period
+        self.core.cfg = dataclasses.replace(self.core.cfg, tick_period=self.tick_period)
         if msg.ticks:
             self.max_ticks = int(msg.ticks)
         self.clock = RunClock(stamp_to_ns(msg.start_time), self.tick_period,

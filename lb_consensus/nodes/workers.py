@@ -12,7 +12,8 @@ stopping': the agent puts them back in its queue) and leave with exit code 0.
 Shipped workers (console scripts, ROS node executables):
 
 * ``sleep_worker``: sleeps cost / speed seconds per job (the scenario's service, for real).
-  Parameter ``speed`` (work units per second, > 0, default 1.0).
+  Parameter ``speed`` (work units per second, > 0, default 1.0), the one that may be set
+  while running (``lb-param set worker_0 speed 1.0``): jobs started after it use it.
 * ``command_worker``: runs a command of its allow-list, without a shell. Payload: UTF-8
   JSON ``{"command": "echo", "args": ["a", "b"]}`` (args optional, strings). Parameters
   ``allowed`` (string array: the executables it may run, exactly as payloads name them,
@@ -23,7 +24,8 @@ Shipped workers (console scripts, ROS node executables):
   malformed payload is FAILED with a one-line reason and nothing runs. When the command
   ends, whatever it left running in its process group is killed.
 
-Parameters of every worker (read once at start, read-only; a bad one: one line, exit 2):
+Parameters of every worker (read once at start, read-only but the sleep worker's speed; a
+bad one: one line, exit 2):
 ``agent_id`` (int >= 0: serves that agent's action) | ``max_goals`` (int >= 1, default 16).
 
 ``python -m lb_consensus.nodes.workers sleep_worker|command_worker [--ros-args ...]`` runs
@@ -208,9 +210,17 @@ class SleepWorker(Worker):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(kwargs.pop('node_name', 'sleep_worker'), **kwargs)
-        self.speed: float = declare(self, 'speed', 1.0, 'work units per second', float,
-                                    positive=True)
+        self.speed: float = declare(self, 'speed', 1.0, 'work units per second (may be set '
+                                    'while running: the jobs started after it use it)',
+                                    float, positive=True, read_only=False)
+        self.add_post_set_parameters_callback(self._speed_set)
         self.serve()
+
+    def _speed_set(self, params: list[Parameter]) -> None:
+        for p in params:
+            if p.name == 'speed':  # checked (> 0) by the node's set-parameters check
+                self.speed = float(p.value)
+                self.get_logger().info(f'speed {self.speed:g} work units per second from now')
 
     def describe(self) -> str:
         return f'sleeps cost / {self.speed:g} s; {super().describe()}'
@@ -220,7 +230,7 @@ class SleepWorker(Worker):
         if not (math.isfinite(cost) and cost >= 0):
             return _outcome(job, JobOutcome.FAILED, f'bad cost: {cost!r}; expected a finite '
                             'number >= 0')
-        if stop.wait(cost / self.speed):
+        if stop.wait(cost / self.speed):  # the speed when the job starts
             return _outcome(job, JobOutcome.CANCELLED, exit_code=0)
         return _outcome(job, JobOutcome.SUCCEEDED, exit_code=0)
 
