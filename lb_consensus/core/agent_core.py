@@ -949,7 +949,7 @@ class AgentCore:
         self._merge_inbox(t)
         self._serve(out)
         if self.estimator is not None:
-            self.p = self.estimator.value  # the next tick's loads and step use it
+            self.p = self.estimator.tick(t)  # the next tick's loads and step use it
         self._finished = t
         return out
 

@@ -11,8 +11,9 @@ per tick (a work unit is one tick of an agent of productivity 1):
   Run times add up per job, so with ``worker_concurrency`` c (c jobs on the worker at once,
   each at the worker's speed) the busy time counted is the slots', and a steady worker gives
   its speed, not c times it;
-* before the first sample, and while no sample is in the window (an idle worker), the
-  estimate keeps its last value (at start: the configured p);
+* the window moves at every tick's end (``tick``) and at every sample; before the first
+  sample, and while no sample is in the window (an idle worker), the estimate keeps its
+  last value (at start: the configured p);
 * it is clamped to [p / tolerance, p * tolerance] around the configured p: the range the
   neighbours accept (``AgentCore.on_load``), so a glitch (a job whose stamps are off) never
   makes the agent's loads refused. A failed, cancelled or timed-out job, or one without a
@@ -24,7 +25,8 @@ period), the jobs started before t0 have ended by t0 + cost_max / p, so from tic
 t0 + cost_max / p + window on every sample in the window is a job run wholly at s': the
 estimate is then p' (within the stamps' jitter), and it passes within 10 % of p' earlier.
 ``tracking_ticks(window, cost_max, p, p')`` = window + ceil(cost_max / min(p, p')) + 1 (one
-tick for the outcome to arrive) bounds it for either direction of change.
+tick for the outcome to arrive) bounds it for either direction of change, for a worker
+kept busy (an idle one gives no samples, and the estimate waits for them).
 """
 
 from __future__ import annotations
@@ -84,6 +86,12 @@ class ProductivityEstimator:
         self.samples += 1
         self._update(tick)
         return True
+
+    def tick(self, tick: int) -> float:
+        """The end of ``tick`` (the agent's finish): the samples older than the window
+        leave it; the estimate, from the samples left (unchanged if none is)."""
+        self._update(tick)
+        return self.value
 
     def _update(self, tick: int) -> None:
         while self._window and self._window[0][0] <= tick - self.window:

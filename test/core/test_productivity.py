@@ -42,7 +42,7 @@ def worker_run(est: ProductivityEstimator, costs, speeds, concurrency: int,
         while done and done[0][0] < t + 1:
             _, cost, run = heapq.heappop(done)
             est.observe(t, cost, run)
-        out.append(est.value)
+        out.append(est.tick(t))
     return out
 
 
