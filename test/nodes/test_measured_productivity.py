@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import reaped, spin_until, VENV_BIN
+from conftest import reaped, REPO, spin_until, VENV_BIN
 
 rclpy = pytest.importorskip('rclpy')
 from lb_consensus_msgs.msg import LoadStamped, NodeParameters  # noqa: E402
@@ -116,3 +116,63 @@ def test_the_published_productivity_follows_a_slowed_worker(ros_env, ros_context
     refused = {s['agent']: s['counters']['measurements_refused'] for s in summaries
                if 'agent' in s}
     assert len(refused) == 3 and not any(refused.values()), summaries
+
+
+SIX = REPO / 'config' / 'six_node_real.yaml'
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize('params, expect', [
+    (['productivity_source:=guessed'], "parameter productivity_source: 'guessed' is not "
+     "allowed; expected 'configured' or 'measured'"),
+    (['productivity_source:=measured'], "parameter productivity_source: 'measured' is not "
+     "allowed with executor 'simulated'"),
+    (['executor:=action', 'productivity_window:=0'], 'parameter productivity_window: 0 is '
+     'not an integer >= 1'),
+    (['executor:=action', 'productivity_tolerance:=0.5'], 'parameter productivity_tolerance: '
+     '0.5 is not'),
+])
+def test_a_bad_productivity_parameter_is_one_line(ros_env, params, expect):
+    proc = subprocess.run([str(VENV_BIN / 'load_agent'), '--ros-args', '-p', f'scenario:={SIX}',
+                           *[a for p in params for a in ('-p', p)]], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert expect in proc.stderr and proc.stderr.strip().count('\n') == 0, proc.stderr
+
+
+@pytest.mark.timeout(120)
+def test_a_bad_speed_is_refused_while_running(ros_env):
+    with reaped(subprocess.Popen([str(VENV_BIN / 'sleep_worker'), '--ros-args', '-r',
+                                  '__node:=worker_9', '-p', 'agent_id:=9'], env=ros_env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)) as worker:
+        got = subprocess.run([str(VENV_BIN / 'lb-param'), 'set', 'worker_9', 'speed', '0.0',
+                              '--timeout', '30'], env=ros_env, capture_output=True, text=True,
+                             timeout=90)
+        assert got.returncode == 1 and 'speed: 0.0 is not a finite number > 0' in got.stderr, \
+            got.stderr
+        ok = subprocess.run([str(VENV_BIN / 'lb-param'), 'get', 'worker_9', 'speed',
+                             '--timeout', '30'], env=ros_env, capture_output=True, text=True,
+                            timeout=90)
+        assert ok.returncode == 0 and float(ok.stdout) == 1.0, ok.stderr
+        worker.send_signal(signal.SIGINT)
+        worker.communicate(timeout=30)
+
+
+def test_lb_launch_passes_measured_productivity_and_refuses_it_without_workers(tmp_path):
+    from lb_consensus.core.scenario import load_scenario
+    from lb_consensus.nodes.launch_plan import ALL_NODES, plan
+
+    p = plan(load_scenario(SIX), SIX, per_process=1, mode=None, bag=None, tick_period=0.1,
+             executor='sleep', productivity='measured')
+    assert p.parameters[ALL_NODES]['productivity_source'] == 'measured'
+    assert 'productivity_source' not in plan(
+        load_scenario(SIX), SIX, per_process=1, mode=None, bag=None, tick_period=0.1,
+        executor='sleep').parameters[ALL_NODES]
+    err = subprocess.run([str(VENV_BIN / 'lb-launch'), str(SIX), '--productivity', 'measured',
+                          '--bag', str(tmp_path / 'bag')], capture_output=True, text=True,
+                         timeout=60, cwd=tmp_path)
+    assert err.returncode == 2 and err.stderr.strip() == (
+        "lb-launch: --productivity: 'measured' is not allowed with --executor simulated; "
+        'expected --executor action or sleep (workers to measure)'), err.stderr
+    assert not (tmp_path / 'bag').exists()
