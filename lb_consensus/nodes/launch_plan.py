@@ -136,8 +136,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
          start: Start | None = Start(), run_namespace: str = '',
          params_file: Path | None = None, user_params: Sequence[Path] = (),
          parameter_services: bool = True, executor: str = 'simulated',
-         worker_concurrency: int = 1, balancing: str = 'consensus',
-         central: bool = False) -> Plan:
+         worker_concurrency: int = 1, productivity: str = 'configured',
+         balancing: str = 'consensus', central: bool = False) -> Plan:
     """The command lines for every process of the run (of this host: ``agents``).
 
     ``start``: add the run coordinator that starts the run once all are discovered (None on
@@ -150,10 +150,12 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     ``executor``: 'simulated' (the agents serve p_i per tick), 'action' (they dispatch to
     workers that the user starts, docs/workers.md) or 'sleep' (action, and a
     ``sleep_worker`` per agent, ``worker_<i>``, of speed p_i / tick_period: work units per
-    second matching the agent's productivity). ``balancing``: every agent's 'consensus'
-    (the protocol) or 'steal' (work stealing). ``central``: the benchmark's baseline, the
-    ``central_dispatcher`` (one queue, nodes/central_dispatcher.py) instead of the agents,
-    the topology manager, the job source and the run coordinator; it runs the run's ticks.
+    second matching the agent's productivity). ``productivity``: 'measured' has every agent
+    estimate its p_i from its worker's completions (``productivity_source``). ``balancing``:
+    every agent's 'consensus' (the protocol) or 'steal' (work stealing). ``central``: the
+    benchmark's baseline, the ``central_dispatcher`` (one queue, nodes/central_dispatcher.py)
+    instead of the agents, the topology manager, the job source and the run coordinator; it
+    runs the run's ticks.
     """
     ns = namespace(run_namespace)
     run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
@@ -171,6 +173,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     if executor != 'simulated':
         run['executor'] = 'action'
         run['worker_concurrency'] = int(worker_concurrency)
+        if productivity != 'configured':
+            run['productivity_source'] = productivity
     p = Plan()
     p.parameters[ALL_NODES] = run
     if bag is not None:
