@@ -153,9 +153,7 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     second matching the agent's productivity). ``productivity``: 'measured' has every agent
     estimate its p_i from its worker's completions (``productivity_source``). ``balancing``:
     every agent's 'consensus' (the protocol) or 'steal' (work stealing). ``central``: the
-    benchmark's baseline, the ``central_dispatcher`` (one queue, nodes/central_dispatcher.py)
-    instead of the agents, the topology manager, the job source and the run coordinator; it
-    runs the run's ticks.
+    baseline's ``central_dispatcher`` (``_central``) for the agents and their services.
     """
     ns = namespace(run_namespace)
     run: dict[str, Any] = {'scenario': str(config), 'summary': True, 'wait_for_start': True,
@@ -194,12 +192,7 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
         _central(p, float(((start.ticks if start else 0) or scenario.ticks) * tick_period), args)
     else:
         _agents(p, scenario, agents, per_process, args, parameter_services)
-    common = {k: run[k] for k in ('scenario', 'summary')}
-    if not central:
-        p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(common)])
-    if job_source and not central:
-        source = {'journal_dir': str(journal)} if journal is not None else {}
-        p.add('job_source', [executable('job_source'), '--ros-args', *args(common, source)])
+        _services(p, run, journal, job_source, args)
     if bag is not None:
         p.add('bag_recorder', [executable('bag_recorder'), '--ros-args',
                                *args(p.parameters[f'{ALL_NAMESPACES}/bag_recorder'])])
@@ -233,8 +226,20 @@ def _coordinator(p: Plan, start: Start, recorder: bool,
     p.add('run_coordinator', [executable('run_coordinator'), '--ros-args', *args(run, coord)])
 
 
+def _services(p: Plan, run: dict[str, Any], journal: Path | None, job_source: bool,
+              args: Callable[..., list[str]]) -> None:
+    """The agents' topology manager and (``job_source``) job source."""
+    common = {k: run[k] for k in ('scenario', 'summary')}
+    p.add('topology_manager', [executable('topology_manager'), '--ros-args', *args(common)])
+    if job_source:
+        source = {'journal_dir': str(journal)} if journal is not None else {}
+        p.add('job_source', [executable('job_source'), '--ros-args', *args(common, source)])
+
+
 def _central(p: Plan, duration: float, args: Callable[..., list[str]]) -> None:
-    """The central dispatcher: the run's scenario, tick period and worker concurrency."""
+    """The central dispatcher (the benchmark's baseline: one queue, instead of the agents,
+    the topology manager, the job source and the run coordinator) for the run's ticks,
+    with the run's scenario, tick period and worker concurrency."""
     try:
         cmd = [executable('central_dispatcher')]
     except LaunchError:  # no console script (a venv installed before it): the module
