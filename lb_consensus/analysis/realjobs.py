@@ -20,7 +20,13 @@ agents (a client that retried elsewhere after a lost answer) is two copies that 
 * the attempts of the counted results (a histogram), their sojourn (finished - the key's
   first submission, seconds) p50 / p95, the makespan (the last counted finish - the first
   submission), and per agent the copies it accepted, holds waiting / running, the jobs it ran
-  (results published, duplicates included) and their queued and measured cost (work units).
+  (results published, duplicates included) and their queued and measured cost (work units);
+* the timeline (:func:`job_timeline`: a bar per execution, from its JobResult's started to
+  finished stamp, or from a start on ``lb/agent_<i>/started`` to its requeue or, still
+  running, to the end of the bag) over the span from the first submission to the last end:
+  per agent its busy time (the bars' durations summed), occupied time (at least one bar on),
+  worker concurrency (``worker_concurrency`` of its NodeParameters in the bag, else the most
+  bars at once) and utilisation = busy / (span x concurrency); the same over all agents.
 
 Where a copy is comes from the job ledger's replay (``ledger.ledger_states``); without it (a
 paper-mode bag) no copy is in transfer or lost.
@@ -28,16 +34,19 @@ paper-mode bag) no copy is in transfer or lost.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import TypedDict
 
 import numpy as np
+import yaml
 
 from lb_consensus.analysis.ledger import JobStates, ledger_states
 from lb_consensus.analysis.run import job_name, RealRecords, Run
 from lb_consensus.core.realjobs import STATUSES
 
-__all__ = ['FailedCounts', 'RealAgent', 'RealDuplicates', 'RealJobs', 'RealSojourn',
-           'RealStatus', 'AGENT_HEAD', 'agent_rows', 'real_jobs', 'real_jobs_lines']
+__all__ = ['AgentBusy', 'FailedCounts', 'RealAgent', 'RealDuplicates', 'RealJobs',
+           'RealSojourn', 'RealStatus', 'Timeline', 'AGENT_HEAD', 'TIMELINE_STATUSES',
+           'agent_busy', 'agent_rows', 'job_timeline', 'real_jobs', 'real_jobs_lines']
 
 _FAILED = ('failed', 'timed_out', 'cancelled')
 
@@ -91,6 +100,10 @@ class RealAgent(TypedDict):
     succeeded: int  # of those, succeeded
     cost: float  # the costs they were queued with, work units
     measured_cost: float  # the work units measured, summed
+    busy_s: float  # its executions' durations summed, over the span (``Timeline``)
+    occupied_s: float  # time with at least one execution on its worker
+    concurrency: int  # jobs its worker runs at once (worker_concurrency)
+    utilisation: float | None  # busy_s / (span_s * concurrency) (None: an empty span)
 
 
 class RealJobs(TypedDict):
@@ -112,6 +125,8 @@ class RealJobs(TypedDict):
     attempts: dict[str, int]  # attempts of the counted results -> keys
     sojourn: RealSojourn  # of the counted results
     makespan_s: float | None  # last counted finish - first submission (None: no result)
+    span_s: float  # the timeline's span: first submission to the last execution's end
+    utilisation: float | None  # all agents: sum busy_s / (span_s * sum concurrency)
     per_agent: list[RealAgent]  # agents 0..n-1 (and any other that took part)
 
 
@@ -314,13 +329,15 @@ def _times(real: RealRecords, copies: _Copies,
              'max_s': float(so.max())}, (max(end) - first) / 1e9)
 
 
-def _per_agent(run: Run, real: RealRecords, copies: _Copies, ends: _Ends) -> list[RealAgent]:
+def _per_agent(run: Run, real: RealRecords, copies: _Copies, ends: _Ends,
+               tl: Timeline) -> list[RealAgent]:
     R = real.results
     agents = sorted(set(range(run.n)) | set(copies.agent.values())
-                    | set(R['agent'].tolist()))
+                    | set(R['agent'].tolist()) | set(tl.agent.tolist()))
     out: list[RealAgent] = []
     for a in agents:
         mine = R['agent'] == a
+        busy = agent_busy(tl, a)
         out.append({'agent': a,
                     'accepted': sum(1 for v in copies.agent.values() if v == a),
                     'waiting': ends['waiting_at'].get(a, 0),
@@ -328,7 +345,9 @@ def _per_agent(run: Run, real: RealRecords, copies: _Copies, ends: _Ends) -> lis
                     'jobs_run': int(mine.sum()),
                     'succeeded': int((mine & (R['status'] == 0)).sum()),
                     'cost': float(R['cost'][mine].sum()),
-                    'measured_cost': float(R['measured_cost'][mine].sum())})
+                    'measured_cost': float(R['measured_cost'][mine].sum()),
+                    'busy_s': busy['busy_s'], 'occupied_s': busy['occupied_s'],
+                    'concurrency': busy['concurrency'], 'utilisation': busy['utilisation']})
     return out
 
 
@@ -356,6 +375,10 @@ def real_jobs(run: Run, states: JobStates | None = None, *,
     succeeded = sum(1 for r in counted.values() if int(R['status'][r]) == 0)
     keys = set(copies.by_key) | set(counted)
     sojourn, makespan = _times(real, copies, counted)
+    tl = job_timeline(run)
+    assert tl is not None  # run.real is not None
+    per_agent = _per_agent(run, real, copies, ends, tl)
+    capacity = tl.span_s * sum(a['concurrency'] for a in per_agent)
     st = ends['status']
     once = succeeded == len({k for k, r in counted.items() if int(R['status'][r]) == 0})
     failed: FailedCounts = {'failed': by_status['failed'],
@@ -371,8 +394,10 @@ def real_jobs(run: Run, states: JobStates | None = None, *,
                          and not len(problems)),
         'problems': problems.out(),
         'attempts': {str(a): c for a, c in sorted(attempts.items())},
-        'sojourn': sojourn, 'makespan_s': makespan,
-        'per_agent': _per_agent(run, real, copies, ends),
+        'sojourn': sojourn, 'makespan_s': makespan, 'span_s': tl.span_s,
+        'utilisation': sum(a['busy_s'] for a in per_agent) / capacity if capacity > 0
+        else None,
+        'per_agent': per_agent,
     }
 
 
@@ -394,6 +419,9 @@ def real_jobs_lines(rj: RealJobs) -> list[str]:
          f'{so["max_s"]:.3f} of {so["count"]}; makespan {rj["makespan_s"]:.3f} s'
          if so['p50_s'] is not None and so['p95_s'] is not None and so['max_s'] is not None
          and rj['makespan_s'] is not None else '- sojourn: no result'),
+        '- utilisation (busy time / (span x worker concurrency)): ' + (
+            f'{100 * rj["utilisation"]:.1f} % of all workers over {rj["span_s"]:.3f} s'
+            if rj['utilisation'] is not None else 'no execution'),
     ]
     lines += [f'- problem: {p}' for p in rj['problems'][:20]]
     lines += [f'- duplicate: {d}' for d in dup['listed'][:20]]
@@ -401,11 +429,178 @@ def real_jobs_lines(rj: RealJobs) -> list[str]:
 
 
 AGENT_HEAD = ('agent', 'accepted', 'waiting', 'running', 'jobs run', 'succeeded', 'cost',
-              'measured cost')
+              'measured cost', 'busy s', 'concurrency', 'utilisation')
 
 
 def agent_rows(rj: RealJobs) -> list[tuple[str, ...]]:
     """The per-agent table's rows (heads: ``AGENT_HEAD``)."""
     return [(str(a['agent']), str(a['accepted']), str(a['waiting']), str(a['running']),
              str(a['jobs_run']), str(a['succeeded']), f'{a["cost"]:.4g}',
-             f'{a["measured_cost"]:.4g}') for a in rj['per_agent']]
+             f'{a["measured_cost"]:.4g}', f'{a["busy_s"]:.3f}', str(a['concurrency']),
+             '-' if a['utilisation'] is None else f'{100 * a["utilisation"]:.1f} %')
+            for a in rj['per_agent']]
+
+
+# -- the timeline of the jobs: per agent its executions, busy time and utilisation ------------
+
+TIMELINE_STATUSES = ('succeeded', 'failed', 'timed_out', 'cancelled', 'requeued', 'running')
+
+
+@dataclass
+class Timeline:
+    """Every execution of a real job as a bar: ``agent``, ``start_ns``, ``end_ns`` (int64
+    arrays, wall clock) and ``status`` (one of ``TIMELINE_STATUSES``) and ``key`` by bar.
+
+    A JobResult is a bar from its started to its finished stamp (its status); a start
+    followed by a requeue of the job (its worker lost) a bar to the requeue ('requeued'); a
+    start with neither a result nor a requeue after it a bar to the end of the bag
+    ('running'). ``span_start_ns`` / ``span_end_ns``: the run's span of real work, from the
+    first submission to the last end of a bar; ``concurrency``: agent -> the jobs its worker
+    runs at once (its ``worker_concurrency`` from the bag's NodeParameters, else the most
+    bars it had at once, at least 1)."""
+
+    agent: np.ndarray
+    start_ns: np.ndarray
+    end_ns: np.ndarray
+    status: list[str]
+    key: list[str]
+    span_start_ns: int
+    span_end_ns: int
+    concurrency: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def span_s(self) -> float:
+        return max(0, self.span_end_ns - self.span_start_ns) / 1e9
+
+
+def _bag_end_ns(run: Run, real: RealRecords) -> int:
+    """The latest stamp of the bag's loads and real jobs' messages."""
+    ends = [int(run.stamp_ns.max()) if run.stamp_ns.size else 0]
+    for rec in (real.submitted, real.started, real.requeued):
+        if len(rec['stamp_ns']):
+            ends.append(int(rec['stamp_ns'].max()))
+    R = real.results
+    if len(R['id']):
+        ends += [int(R['stamp_ns'].max()), int(R['finished_ns'].max())]
+    return max(ends)
+
+
+def _start_bars(real: RealRecords, ended: set[int],
+                end_ns: int) -> list[tuple[int, int, int, str, int]]:
+    """(agent, start, end, status, id) of each start that a requeue ended, and of each start
+    of a job without a result that is still on (no requeue after it)."""
+    events = [(int(s), 1, int(j), int(a)) for s, j, a in zip(
+        real.started['stamp_ns'].tolist(), real.started['id'].tolist(),
+        real.started['agent'].tolist())]
+    events += [(int(s), 0, int(j), int(a)) for s, j, a in zip(
+        real.requeued['stamp_ns'].tolist(), real.requeued['id'].tolist(),
+        real.requeued['agent'].tolist())]
+    open_: dict[int, tuple[int, int]] = {}  # id -> (agent, start) of its open start
+    bars: list[tuple[int, int, int, str, int]] = []
+    for stamp, is_start, j, a in sorted(events):
+        if is_start:
+            open_[j] = (a, stamp)
+        elif j in open_:
+            sa, s0 = open_.pop(j)
+            bars.append((sa, s0, stamp, 'requeued', j))
+    bars += [(a, s0, max(s0, end_ns), 'running', j) for j, (a, s0) in open_.items()
+             if j not in ended]
+    return bars
+
+
+def _param_concurrency(run: Run) -> dict[int, int]:
+    """agent -> its worker_concurrency, from the bag's first NodeParameters of each node."""
+    out: dict[int, int] = {}
+    for text in run.initial_parameters.values():
+        try:
+            stack = [yaml.safe_load(text)]
+        except yaml.YAMLError:
+            continue
+        while stack:
+            node = stack.pop()
+            if not isinstance(node, dict):
+                continue
+            p = node.get('ros__parameters')
+            if isinstance(p, dict) and isinstance(p.get('agent_id'), int) and \
+                    isinstance(p.get('worker_concurrency'), int):
+                out[int(p['agent_id'])] = max(1, int(p['worker_concurrency']))
+            stack.extend(v for k, v in node.items() if k != 'ros__parameters')
+    return out
+
+
+def _most_at_once(start: np.ndarray, end: np.ndarray) -> int:
+    """The most intervals [start, end) open at one time."""
+    if not len(start):
+        return 0
+    ev = sorted([(int(s), 1) for s in start.tolist()] + [(int(e), -1) for e in end.tolist()])
+    now = best = 0
+    for _, d in ev:
+        now += d
+        best = max(best, now)
+    return best
+
+
+def job_timeline(run: Run) -> Timeline | None:
+    """The bars of every execution of the run's real jobs (None: no real jobs)."""
+    real = run.real
+    if real is None:
+        return None
+    R = real.results
+    end_ns = _bag_end_ns(run, real)
+    rows = [(int(a), int(s), max(int(s), int(f)), STATUSES.get(int(st), 'failed'), int(j))
+            for a, s, f, st, j in zip(R['agent'].tolist(), R['started_ns'].tolist(),
+                                      R['finished_ns'].tolist(), R['status'].tolist(),
+                                      R['id'].tolist())]
+    rows += _start_bars(real, {int(j) for j in R['id'].tolist()}, end_ns)
+    rows.sort(key=lambda r: (r[0], r[1]))
+    keys = {int(j): k for j, k in zip(real.submitted['id'].tolist(), real.keys)}
+    keys.update({int(j): k for j, k in zip(R['id'].tolist(), real.result_keys)})
+    agent = np.asarray([r[0] for r in rows], dtype=np.int64)
+    start = np.asarray([r[1] for r in rows], dtype=np.int64)
+    end = np.asarray([r[2] for r in rows], dtype=np.int64)
+    firsts = [int(real.submitted['stamp_ns'].min())] if len(real.submitted['stamp_ns']) else []
+    span0 = min(firsts + ([int(start.min())] if len(start) else []), default=end_ns)
+    span1 = int(end.max()) if len(end) else span0
+    conc = _param_concurrency(run)
+    for a in sorted(set(agent.tolist()) | set(range(run.n))):
+        if a not in conc:
+            mine = agent == a
+            conc[a] = max(1, _most_at_once(start[mine], end[mine]))
+    return Timeline(agent, start, end, [r[3] for r in rows],
+                    [keys.get(r[4], job_name(r[4])) for r in rows], span0, span1, conc)
+
+
+def _union_ns(start: np.ndarray, end: np.ndarray) -> int:
+    """The length of the union of the intervals [start, end)."""
+    total, cur_s, cur_e = 0, None, None
+    for s, e in sorted(zip(start.tolist(), end.tolist())):
+        if cur_e is None or s > cur_e:
+            if cur_e is not None and cur_s is not None:
+                total += cur_e - cur_s
+            cur_s, cur_e = s, e
+        else:
+            cur_e = max(cur_e, e)
+    if cur_e is not None and cur_s is not None:
+        total += cur_e - cur_s
+    return int(total)
+
+
+class AgentBusy(TypedDict):
+    """One agent's time on its worker, over the timeline's span."""
+
+    busy_s: float  # the executions' durations, summed (clipped to the span)
+    occupied_s: float  # time with at least one execution on its worker
+    concurrency: int  # jobs its worker runs at once
+    utilisation: float | None  # busy_s / (span_s * concurrency) (None: an empty span)
+
+
+def agent_busy(tl: Timeline, agent: int) -> AgentBusy:
+    """Busy time and utilisation of ``agent`` over the timeline's span."""
+    mine = tl.agent == agent
+    s = np.clip(tl.start_ns[mine], tl.span_start_ns, tl.span_end_ns)
+    e = np.clip(tl.end_ns[mine], tl.span_start_ns, tl.span_end_ns)
+    busy = float((e - s).sum()) / 1e9
+    c = tl.concurrency.get(agent, 1)
+    span = tl.span_s
+    return {'busy_s': busy, 'occupied_s': _union_ns(s, e) / 1e9, 'concurrency': c,
+            'utilisation': busy / (span * c) if span > 0 else None}

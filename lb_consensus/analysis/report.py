@@ -27,8 +27,14 @@ With the simulator's ensemble (``result['twin']``, ``analysis.twin``) also:
 
 A bag with real jobs (``result['real_jobs']``, ``analysis.realjobs``) also has the section
 "Real jobs" (every accepted copy ended, waiting, running or in transfer; each key's result
-counted once; duplicates; sojourn, makespan; a table per agent) and ``real_jobs`` in
-numbers.json.
+counted once; duplicates; sojourn, makespan, utilisation; a table per agent with its busy
+time and utilisation), ``real_jobs`` in numbers.json and the REAL_PLOTS:
+
+- ``jobs_gantt.png``: one row per agent, a bar per execution of a job (its worker's
+  started to finished stamps; a requeued or still running one too), coloured by status,
+  seconds since the first submission; each row names its utilisation;
+- ``productivity.png``: each agent's productivity as it published it (LoadStamped) over
+  the same seconds (flat for a configured productivity; a measured one varies).
 
 ``write_comparison(a, b, out)`` puts two runs side by side (overlaid plots and a table).
 ``write_ensemble_report(ens, out, reports)`` writes the report of an ensemble of runs
@@ -52,7 +58,8 @@ from lb_consensus.analysis.compare import Comparison
 from lb_consensus.analysis.estimates import Estimates
 from lb_consensus.analysis.ledger import FINDINGS, JobLedger, WorkLedger
 from lb_consensus.analysis.metrics import Metrics
-from lb_consensus.analysis.realjobs import AGENT_HEAD, agent_rows, real_jobs_lines, RealJobs
+from lb_consensus.analysis.realjobs import (AGENT_HEAD, agent_busy, agent_rows, job_timeline,
+                                            real_jobs_lines, RealJobs, Timeline)
 from lb_consensus.analysis.run import Tuning
 from lb_consensus.analysis.segments import Segment
 from lb_consensus.analysis.summary import (AnalysisResult, EnsembleResult, segment_label,
@@ -63,13 +70,14 @@ from lb_consensus.core.ensemble import SimBands
 __all__ = ['EnsembleNumbers', 'Numbers', 'NumbersMetrics', 'RunSummary', 'TableRow',
            'ensemble_numbers', 'numbers', 'run_summary', 'write_report', 'write_comparison',
            'write_ensemble_report', 'to_json', 'PLOTS', 'TWIN_PLOTS', 'TWIN_SECTION',
-           'REAL_JOBS_SECTION', 'real_jobs_section']
+           'REAL_JOBS_SECTION', 'REAL_PLOTS', 'real_jobs_section']
 
 PLOTS = ('trajectories.png', 'averaged.png', 'err.png', 'max_dev.png', 'queues.png',
          'delays.png')
 TWIN_PLOTS = ('twin_agents.png', 'twin_err.png')  # with the simulator's ensemble
 TWIN_SECTION = 'Averaged model vs simulator ensemble vs DDS'
 REAL_JOBS_SECTION = 'Real jobs'  # a bag with real jobs
+REAL_PLOTS = ('jobs_gantt.png', 'productivity.png')  # a bag with real jobs
 _ARRAY_KEYS = {'series', 'trajectory', 'values', 'values_ms', 'theory',
                'disagreement_series', 'bands', 'sim_sq_norm_series',
                'averaged_sq_norm_series'}
@@ -240,7 +248,91 @@ def _plot_all(result: AnalysisResult, out: Path) -> list[str]:
     tw = result['twin']
     if 'skipped' not in tw:
         written += _twin_plots(plt, tw, [result], out)
+    tl = job_timeline(result['run']) if 'real_jobs' in result else None
+    if tl is not None:
+        for name, real_draw in zip(REAL_PLOTS, (_plot_gantt, _plot_productivity)):
+            fig = real_draw(plt, result['run'], tl)
+            fig.tight_layout()
+            fig.savefig(out / name, dpi=110)
+            plt.close(fig)
+            written.append(name)
     return written
+
+
+# a bar's colour by its status (Timeline.status)
+_STATUS_COLOURS = {'succeeded': 'tab:green', 'failed': 'tab:red', 'timed_out': 'tab:orange',
+                   'cancelled': '0.55', 'requeued': 'tab:purple', 'running': 'tab:blue'}
+
+
+def _plot_gantt(plt: Any, run: Run, tl: Timeline) -> Any:
+    """One row per agent, a bar per execution coloured by status (seconds since the first
+    submission); each row's label names its utilisation."""
+    agents = sorted(set(range(run.n)) | set(tl.agent.tolist()))
+    fig, ax = plt.subplots(figsize=(12, 0.9 + 0.55 * len(agents)))
+    t0 = tl.span_start_ns
+    y, h = _lanes(tl, agents)
+    for status, colour in _STATUS_COLOURS.items():
+        sel = np.asarray([s == status for s in tl.status], dtype=bool)
+        if not sel.any():
+            continue
+        left = (tl.start_ns[sel] - t0) / 1e9
+        width = np.maximum((tl.end_ns[sel] - tl.start_ns[sel]) / 1e9, 1e-3)
+        ax.barh(y[sel], width, left=left, height=h[sel], color=colour, edgecolor='k',
+                lw=0.3, label=f'{status} ({int(sel.sum())})')
+    labels = []
+    for a in agents:
+        u = agent_busy(tl, a)['utilisation']
+        labels.append(f'agent {a}' + ('' if u is None else f' ({100 * u:.0f} %)'))
+    ax.set_yticks(range(len(agents)), labels)
+    ax.invert_yaxis()
+    ax.set_xlim(0, max(tl.span_s, 1e-3))
+    ax.set(xlabel='s since the first submission',
+           title=f'{run.scenario.name}: jobs per agent ({len(tl.status)} executions; '
+                 'utilisation = busy / (span × worker concurrency))')
+    ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.5 / len(agents) - 0.12),
+              ncol=6, frameon=False)
+    return fig
+
+
+def _lanes(tl: Timeline, agents: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per bar its y (centre) and height: an agent's row split into lanes, so that the
+    executions that overlap (a worker running several jobs at once) are side by side."""
+    y = np.zeros(len(tl.status))
+    h = np.zeros(len(tl.status))
+    for row, a in enumerate(agents):
+        idx = np.flatnonzero(tl.agent == a)
+        idx = idx[np.argsort(tl.start_ns[idx], kind='stable')]
+        ends: list[int] = []  # per lane the end of its last bar
+        lane = np.zeros(len(idx), dtype=int)
+        for k, b in enumerate(idx.tolist()):
+            free = [m for m, e in enumerate(ends) if e <= int(tl.start_ns[b])]
+            if free:
+                lane[k] = free[0]
+                ends[free[0]] = int(tl.end_ns[b])
+            else:
+                lane[k] = len(ends)
+                ends.append(int(tl.end_ns[b]))
+        n = max(1, len(ends))
+        y[idx] = row - 0.4 + (lane + 0.5) * 0.8 / n
+        h[idx] = 0.8 / n * 0.9
+    return y, h
+
+
+def _plot_productivity(plt: Any, run: Run, tl: Timeline) -> Any:
+    """Each agent's published productivity (LoadStamped) over the timeline's seconds."""
+    many, lw = _many(run)
+    fig, ax = plt.subplots(figsize=(12, 4.2))
+    p = run.loads['productivity']
+    t = (run.start_ns + np.arange(run.ticks) * run.tick_period * 1e9 - tl.span_start_ns) / 1e9
+    for i in range(run.n):
+        ok = run.present[:, i]
+        ax.step(t[ok], p[ok, i], where='post', lw=lw, label=None if many else f'agent {i}')
+    ax.axvspan(0, tl.span_s, color='0.9', zorder=0, label='real jobs (first submission to '
+               'last end)')
+    ax.set(xlabel='s since the first submission', ylabel='productivity (work units / tick)',
+           title='published productivity (LoadStamped)')
+    ax.legend(fontsize=7, ncol=3)
+    return fig
 
 
 def _many(run: Run) -> tuple[bool, float]:
