@@ -100,7 +100,7 @@ class RealAgent(TypedDict):
     succeeded: int  # of those, succeeded
     cost: float  # the costs they were queued with, work units
     measured_cost: float  # the work units measured, summed
-    busy_s: float  # its executions' durations summed, over the span (``Timeline``)
+    busy_s: float  # its executions' durations summed, clipped to the span (seconds)
     occupied_s: float  # time with at least one execution on its worker
     concurrency: int  # jobs its worker runs at once (worker_concurrency)
     utilisation: float | None  # busy_s / (span_s * concurrency) (None: an empty span)
