@@ -20,13 +20,14 @@ MSG_SOURCES := msg_defs/CMakeLists.txt msg_defs/package.xml $(wildcard msg_defs/
 PKG_SOURCES := setup.py setup.cfg package.xml
 
 .PHONY: help setup test test-stress demo colcon-check clean lock bench-sim bench-ros bench-analyze paper \
-	faults soak security-check bench-twin bench-work
+	faults soak security-check bench-twin bench-work demo-work
 
 help:
 	@echo 'make setup         create $(VENV) (pinned), build lb_consensus_msgs, install the package'
 	@echo 'make test          set up if needed, then run the tests (isolated ROS_DOMAIN_ID)'
 	@echo 'make test-stress   the tests (STRESS_TESTS=...) STRESS_N times with every core busy'
 	@echo 'make demo          set up, run six agents over DDS with a bag, analyse it (runs/demo/)'
+	@echo 'make demo-work     six agents hash and compress generated files (real jobs), report (runs/demo-work/)'
 	@echo 'make colcon-check  a plain clone built with colcon; the demo run from its install space'
 	@echo 'make bench-sim     simulator benchmark (JSON on stdout, also runs/bench/sim.json)'
 	@echo 'make bench-ros     agents over DDS vs a bare rclpy ring (JSON, also runs/bench/ros.json)'
@@ -84,6 +85,12 @@ demo: setup
 	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(VENV)/bin/lb-launch config/six_node.yaml --mode jobs \
 	  --duration $(DEMO_DURATION) --bag runs/demo/bag
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/lb-analyze runs/demo/bag --out runs/demo --eps 1 10 100
+
+# Real work: six agents with command workers (sha256sum, gzip) on files it generates, the
+# jobs submitted with lb-submit, the bag analysed (job timeline, utilisation, sojourn) into
+# runs/demo-work/report/. About a minute. DEMO_WORK_ARGS='--jobs 400' to change.
+demo-work: setup
+	ROS_DOMAIN_ID=$(ROS_DOMAIN_ID) $(PY) scripts/demo_work.py --out runs/demo-work $(DEMO_WORK_ARGS)
 
 colcon-check: setup
 	@echo 'colcon-check: installing colcon (requirements-colcon.lock)'
