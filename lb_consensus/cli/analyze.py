@@ -14,7 +14,9 @@ each against the averaged model of its own parameters (``segments`` in the JSON,
 the report, a line per change on the trajectory plot; the table's ``segment k`` rows). A bag
 with real jobs (submitted with lb-submit) also prints their section after the table: every
 accepted copy ended, waiting, running or in transfer, each key's result counted once, the
-duplicates, sojourn and makespan, and a table per agent (``real_jobs`` in the JSON). Bad
+duplicates, sojourn, makespan and utilisation, and a table per agent with its busy time and
+utilisation (``real_jobs`` in the JSON; the report adds the job timeline, jobs_gantt.png,
+and the agents' published productivity, productivity.png). Bad
 input (a missing, empty, foreign bag, a bag without scenario) is one line ``lb-analyze: ...``
 on stderr and exit status 2; a bag whose recorder was killed is reindexed with a warning.
 
