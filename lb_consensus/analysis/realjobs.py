@@ -547,10 +547,12 @@ def job_timeline(run: Run) -> Timeline | None:
         return None
     R = real.results
     end_ns = _bag_end_ns(run, real)
-    rows = [(int(a), int(s), max(int(s), int(f)), STATUSES.get(int(st), 'failed'), int(j))
+    # (a result without a started stamp, or one after its finish: a bar of no length)
+    rows = [(int(a), int(s) if 0 < s <= f else int(f), int(f),
+             STATUSES.get(int(st), 'failed'), int(j))
             for a, s, f, st, j in zip(R['agent'].tolist(), R['started_ns'].tolist(),
                                       R['finished_ns'].tolist(), R['status'].tolist(),
-                                      R['id'].tolist())]
+                                      R['id'].tolist()) if f > 0]
     rows += _start_bars(real, {int(j) for j in R['id'].tolist()}, end_ns)
     rows.sort(key=lambda r: (r[0], r[1]))
     keys = {int(j): k for j, k in zip(real.submitted['id'].tolist(), real.keys)}
