@@ -143,7 +143,26 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
                                              'sojourn_p95_s', 'ok')})
     if bag and (out / 'bag').exists():
         res.update(_bag_figures(out / 'bag', env, int(summary.get('accepted') or 0)))
+    elif '--central' in launch:
+        res.update(_central_figures(out / 'bag.logs', int(summary.get('accepted') or 0)))
     return res
+
+
+def _central_figures(logs: Path, jobs: int) -> dict[str, Any]:
+    """The dispatcher's own counts (its last JSON line; a --central run has no bag): no
+    messages between balancers, one move per job (dispatcher to worker)."""
+    found: dict[str, Any] = {}
+    for log in sorted(logs.glob('central_dispatcher*.log')):
+        for line in log.read_text(errors='replace').splitlines():
+            if line.startswith('{') and '"goals"' in line:
+                try:
+                    found = json.loads(line)
+                except json.JSONDecodeError:
+                    pass
+    per = max(jobs, 1)
+    return {'balancing_messages_per_job': 0.0, 'jobs_moved_per_job': 1.0,
+            'dispatcher': found, 'dispatcher_messages_per_job':
+            (found.get('messages', 0) / per) if found else None}
 
 
 def _bag_figures(bag: Path, env: dict[str, str], jobs: int) -> dict[str, Any]:
