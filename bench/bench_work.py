@@ -56,7 +56,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import emit  # noqa: E402
+from _report import emit, proc_table  # noqa: E402
 
 CONFIG = REPO / 'config' / 'six_node_real.yaml'
 SPEEDS = (2.0, 0.75, 1.2, 1.7, 3.5, 2.1)  # p_i: work units per tick
@@ -130,10 +130,17 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
                 launcher.send_signal(signal.SIGINT)
             try:
                 launcher.wait(120)
-            except subprocess.TimeoutExpired:
-                os.killpg(launcher.pid, signal.SIGKILL)
+            except subprocess.TimeoutExpired:  # its children live in their own sessions
+                _log(f'{name}: lb-launch did not stop in 120 s of SIGINT; killed')
+                for pid in [launcher.pid, *_descendants(launcher.pid)]:
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
                 launcher.wait()
     res: dict[str, Any] = {'case': name, 'wall_s': round(time.monotonic() - t0, 1)}
+    (out / 'submit.json').write_text(sub.stdout)
+    (out / 'submit.err').write_text(sub.stderr)
     try:
         summary = json.loads(sub.stdout)
     except json.JSONDecodeError:
@@ -142,10 +149,23 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
                                              'waiting', 'makespan_s', 'sojourn_p50_s',
                                              'sojourn_p95_s', 'ok')})
     if bag and (out / 'bag').exists():
-        res.update(_bag_figures(out / 'bag', env, int(summary.get('accepted') or 0)))
+        try:
+            res.update(_bag_figures(out / 'bag', env, int(summary.get('accepted') or 0)))
+        except Exception as err:  # a bag not closed: the case's figures say so
+            res['bag_error'] = str(err)
     elif '--central' in launch:
         res.update(_central_figures(out / 'bag.logs', int(summary.get('accepted') or 0)))
     return res
+
+
+def _descendants(pid: int) -> list[int]:
+    table = proc_table()
+    out, todo = [], [pid]
+    while todo:
+        kids = [p for p, parent in table.items() if parent == todo.pop()]
+        out += kids
+        todo += kids
+    return out
 
 
 def _central_figures(logs: Path, jobs: int) -> dict[str, Any]:

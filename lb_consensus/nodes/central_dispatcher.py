@@ -25,6 +25,8 @@ Parameters (read once at start; a bad one: one line, exit code 2):
 - ``scenario`` (YAML: the number of workers, and their productivities for ``measured_cost``);
 - ``workers`` (int >= 0, default 0: the scenario's n);
 - ``worker_concurrency`` (int >= 1, default 1: goals in flight per worker);
+- ``worker_prefetch`` (int >= 0, default 0: more goals in flight per worker, waiting there
+  for a worker that runs ``worker_concurrency`` at once: lb-launch --executor sleep sets 1);
 - ``goal_jobs`` (int >= 1, default 1: jobs per goal, a batch from the queue's head, at most
   1/n of the jobs waiting: fewer round trips, but a slow worker's batch at the tail can
   lengthen the makespan);
@@ -92,6 +94,9 @@ class CentralDispatcher(Node):
                              if scenario is not None and scenario.n == n else [])
         self.concurrency = declare(self, 'worker_concurrency', 1, 'goals in flight per '
                                    'worker', int, minimum=1)
+        self.concurrency += declare(self, 'worker_prefetch', 0, 'goals in flight per worker '
+                                    'beyond worker_concurrency (they wait at the worker)', int,
+                                    minimum=0)
         self.goal_jobs = declare(self, 'goal_jobs', 1, 'jobs per goal', int, minimum=1)
         self.agent_id = declare(self, 'agent_id', 0, 'serves lb/agent_<i>/submit', int,
                                 minimum=0)

@@ -150,8 +150,10 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     ``executor``: 'simulated' (the agents serve p_i per tick), 'action' (they dispatch to
     workers that the user starts, docs/workers.md) or 'sleep' (action, and a
     ``sleep_worker`` per agent, ``worker_<i>``, of speed p_i / tick_period: work units per
-    second matching the agent's productivity). ``productivity``: 'measured' has every agent
-    estimate its p_i from its worker's completions (``productivity_source``). ``balancing``:
+    second matching the agent's productivity, running ``worker_concurrency`` goals at once;
+    the agents keep one more goal there, ``worker_prefetch``). ``productivity``: 'measured'
+    has every agent estimate its p_i from its worker's completions (``productivity_source``).
+    ``balancing``:
     every agent's 'consensus' (the protocol) or 'steal' (work stealing). ``central``: the
     baseline's ``central_dispatcher`` (``_central``) for the agents and their services.
     """
@@ -171,6 +173,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     if executor != 'simulated':
         run['executor'] = 'action'
         run['worker_concurrency'] = int(worker_concurrency)
+        if executor == 'sleep':  # its workers run C goals at once: one more waits there
+            run['worker_prefetch'] = 1
         if productivity != 'configured':
             run['productivity_source'] = productivity
     p = Plan()
@@ -204,7 +208,8 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
             p.add(f'worker_{i}', [executable('sleep_worker'), '--ros-args', *head, '-r',
                                   f'__node:=worker_{i}', '-p', f'agent_id:={i}', '-p',
                                   f'speed:={speed!r}', '-p',
-                                  f'max_goals:={max(int(worker_concurrency), 16)}'])
+                                  f'max_goals:={max(int(worker_concurrency), 16)}', '-p',
+                                  f'parallel:={int(worker_concurrency)}'])
     return p
 
 

@@ -13,7 +13,8 @@ Endpoints (jobs mode), relative to the run's namespace:
   (with the tick's JobsCompleted, so the ledger sees it end like a simulated job);
 - action client ``lb/agent_<i>/execute`` (ExecuteJob) with ``executor:=action``: waiting
   jobs go to the worker from the queue's head, one goal per job (up to ``worker_batch``
-  jobs per goal), up to ``worker_concurrency`` goals at once, as soon as a slot is free (a
+  jobs per goal), up to ``worker_concurrency`` (+ ``worker_prefetch``, goals that wait at a
+  worker running ``parallel`` goals at once) goals at once, as soon as a slot is free (a
   result frees one). A worker
   that vanishes (its server leaves the graph, or is replaced by a restarted one: checked
   every tick by the GID of its status publisher) loses its jobs' executions: they wait
@@ -69,6 +70,10 @@ class RealJobs:
         self.client: ActionClient | None = None
         if self.core.cfg.executor == 'action':
             self.client = ActionClient(agent, ExecuteJob, topics.execute_action(i))
+        self.prefetch = int(agent._param(
+            'worker_prefetch', 0, 'goals sent beyond worker_concurrency, to wait at the worker '
+            '(one that runs worker_concurrency at once: a sleep_worker with parallel) so it '
+            'never idles between goals', int, minimum=0))
         self.batch = int(agent._param('worker_batch', 1, 'jobs per ExecuteJob goal at most '
                                       '(executor action; for many short jobs)', int,
                                       minimum=1))
@@ -118,7 +123,7 @@ class RealJobs:
         goal per free slot, each of up to ``worker_batch`` jobs from the queue's head."""
         if self.client is None or self.agent.done or not self.client.server_is_ready():
             return
-        free = self.concurrency - len(self._goals)
+        free = self.concurrency + self.prefetch - len(self._goals)
         jobs = self.core.dispatch(free * self.batch)
         if not jobs:
             return

@@ -4,10 +4,13 @@ A worker serves ``lb/agent_<i>/execute`` (``topics.execute_action``). A goal car
 (usually one); the worker runs them in order, publishes one feedback per job it ran and
 returns one ``JobOutcome`` per job, in order, with its node name. Several goals run at once
 (a ReentrantCallbackGroup on a MultiThreadedExecutor), up to ``max_goals``; a goal beyond it
-is rejected. A cancel request stops the running job: it and the jobs after it are
-CANCELLED and the goal ends CANCELED. SIGINT / SIGTERM stop the running jobs (a command's
-process group is killed), end their goals ABORTED (those jobs CANCELLED, reason 'worker
-stopping': the agent puts them back in its queue) and leave with exit code 0.
+is rejected. ``parallel`` of them run at once (default: all); the others wait, in the order
+they came, for one to end, so a client may send the next goal before the last one ended
+(prefetch: the worker never idles between goals). A cancel request stops the running job:
+it and the jobs after it are CANCELLED and the goal ends CANCELED. SIGINT / SIGTERM stop the
+running jobs (a command's process group is killed), end their goals ABORTED (those jobs
+CANCELLED, reason 'worker stopping': the agent puts them back in its queue) and leave with
+exit code 0.
 
 Shipped workers (console scripts, ROS node executables):
 
@@ -26,7 +29,9 @@ Shipped workers (console scripts, ROS node executables):
 
 Parameters of every worker (read once at start, read-only but the sleep worker's speed; a
 bad one: one line, exit 2):
-``agent_id`` (int >= 0: serves that agent's action) | ``max_goals`` (int >= 1, default 16).
+``agent_id`` (int >= 0: serves that agent's action) | ``max_goals`` (int >= 1, default 16)
+| ``parallel`` (int >= 0, default 0: every accepted goal runs at once; k: at most k run, the
+others wait).
 
 ``python -m lb_consensus.nodes.workers sleep_worker|command_worker [--ros-args ...]`` runs
 one without the console scripts. See docs/workers.md (and how to write a worker).
@@ -34,6 +39,7 @@ one without the console scripts. See docs/workers.md (and how to write a worker)
 
 from __future__ import annotations
 
+from collections import deque
 import json
 import math
 import os
@@ -91,8 +97,13 @@ class Worker(Node):
                                      'runs (it serves lb/agent_<i>/execute)', int, minimum=0)
         self.max_goals: int = declare(self, 'max_goals', 16, 'goals run at once (a goal '
                                       'beyond it is rejected)', int, minimum=1)
+        parallel: int = declare(self, 'parallel', 0, 'goals run at once (0: every accepted '
+                                'one; more wait for a free slot, in order)', int, minimum=0)
+        self.parallel = parallel or self.max_goals
         self._lock = threading.Lock()
         self._goals = 0  # accepted and not yet ended
+        self._running = 0  # goals running their jobs (at most parallel)
+        self._turns: deque[threading.Event] = deque()  # goals waiting for a slot, in order
         self._stops: dict[bytes, threading.Event] = {}  # per goal: stop its running job
         self.stopping = False
         self.server: ActionServer | None = None
@@ -109,7 +120,8 @@ class Worker(Node):
 
     def describe(self) -> str:
         """A few words on what this worker runs, for its start-up log line."""
-        return f'up to {self.max_goals} goals at once'
+        run = '' if self.parallel >= self.max_goals else f', {self.parallel} run at once'
+        return f'up to {self.max_goals} goals{run}'
 
     def run_job(self, job: Job, stop: threading.Event) -> JobOutcome:
         raise NotImplementedError
@@ -149,6 +161,7 @@ class Worker(Node):
 
     def _execute(self, goal_handle) -> ExecuteJob.Result:
         stop = self._stop_event(goal_handle)
+        slot = self._take_slot(stop)
         try:
             outcomes = self._run_jobs(goal_handle, stop)
             self._end(goal_handle, stop.is_set() and
@@ -158,6 +171,29 @@ class Worker(Node):
             with self._lock:
                 self._goals -= 1
                 self._stops.pop(bytes(goal_handle.goal_id.uuid), None)
+                if slot:
+                    self._running -= 1
+                    while self._turns and self._running < self.parallel:
+                        self._running += 1
+                        self._turns.popleft().set()  # the next waiting goal runs
+
+    def _take_slot(self, stop: threading.Event) -> bool:
+        """Wait (in arrival order) until fewer than ``parallel`` goals run; False if the goal
+        was stopped first (its jobs are then CANCELLED without running)."""
+        with self._lock:
+            if self._running < self.parallel and not self._turns:
+                self._running += 1
+                return True
+            turn = threading.Event()
+            self._turns.append(turn)
+        while not turn.wait(POLL_S):
+            if stop.is_set():
+                with self._lock:
+                    if turn.is_set():  # given a slot just now: hand it on
+                        return True
+                    self._turns.remove(turn)
+                return False
+        return True
 
     def _run_jobs(self, goal_handle, stop: threading.Event) -> list[JobOutcome]:
         outcomes: list[JobOutcome] = []

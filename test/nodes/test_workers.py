@@ -318,6 +318,31 @@ def test_a_goal_beyond_max_goals_is_rejected(net):
         assert _stop(proc) == 0
 
 
+def test_parallel_1_runs_the_goals_one_after_another_in_the_order_they_came(net):
+    with reaped(_worker(net.env, 'sleep_worker', 5, 'parallel:=1', 'speed:=10.0')) as proc:
+        handles = [net.send(5, [_job(2.0)]) for _ in range(3)]  # 0.2 s each, all accepted
+        spans = []
+        for handle in handles:
+            status, result, _ = net.result(handle)
+            assert status == GoalStatus.STATUS_SUCCEEDED
+            spans.append(_span(result.outcomes[0]))
+        for (s0, e0), (s1, _) in zip(spans, spans[1:]):
+            assert s1 >= e0, f'overlap: {spans}'  # one at a time, in the order sent
+        # a waiting goal cancelled before its turn: its job CANCELLED, never started
+        first = net.send(5, [_job(400.0)])
+        waiting = net.send(5, [_job(1.0)])
+        cancel = waiting.cancel_goal_async()
+        assert spin_until(net.executor, cancel.done, WAIT_S)
+        status, result, _ = net.result(waiting)
+        assert status == GoalStatus.STATUS_CANCELED
+        assert [o.status for o in result.outcomes] == [JobOutcome.CANCELLED]
+        assert result.outcomes[0].reason == 'cancelled (not started)'
+        cancel = first.cancel_goal_async()
+        assert spin_until(net.executor, cancel.done, WAIT_S)
+        assert net.result(first)[0] == GoalStatus.STATUS_CANCELED
+        assert _stop(proc) == 0
+
+
 # -- parameters and the docs' example ------------------------------------------------------
 
 @pytest.mark.parametrize('kind, param, line', [
