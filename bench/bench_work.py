@@ -8,8 +8,9 @@ Six agents of ``config/six_node_real.yaml`` (the paper's links and productivitie
 1.2, 1.7, 3.5, 2.1), each with a ``sleep_worker`` of speed p_i / tick period (0.1 s): 112.5
 work units per second in all. ``--jobs`` jobs (default 2000) of exponential cost (seeded),
 scaled so the ideal makespan Sum cost / Sum speed is ``--ideal`` seconds (default 60). Each
-case is one ``lb-launch ... --executor sleep --bag`` run in its own ROS domain and one
-``lb-submit --wait --json`` of every job at once, then ``lb-analyze --json`` of its bag:
+case is one ``lb-launch ... --executor sleep --bag`` run in its own ROS domain and, once it
+runs (its tick 0; the dispatcher: its six workers seen), one ``lb-submit --wait --json`` of
+every job at once, then ``lb-analyze --json`` of its bag:
 
 - (a) ``consensus``: the local-voting protocol (the scenario's);
 - (b) ``none``: ``--no-redistribution`` (every agent runs what it was given);
@@ -120,6 +121,7 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
         launcher = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env,
                                     cwd=REPO, start_new_session=True)
         try:
+            _wait_ready(out, '--central' in launch, launcher)
             sub = subprocess.run(_bin('lb-submit') + [str(jobs), '--wait', '--json',
                                                       '--no-progress', '--discovery-timeout',
                                                       '60', '--timeout', str(duration), *submit],
@@ -156,6 +158,19 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
     elif '--central' in launch:
         res.update(_central_figures(out / 'bag.logs', int(summary.get('accepted') or 0)))
     return res
+
+
+def _wait_ready(out: Path, central: bool, launcher: subprocess.Popen) -> None:
+    """Until the run is up (its tick 0 in the launcher's log; the dispatcher: all six
+    workers seen), so every case's makespan starts with a working system; at most 180 s."""
+    log, mark = ((out / 'bag.logs' / 'central_dispatcher.log', 'workers ready: 6 of 6')
+                 if central else (out / 'launch.log', 'tick 0/'))
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and launcher.poll() is None:
+        if log.exists() and mark in log.read_text(errors='replace'):
+            return
+        time.sleep(0.1)
+    _log(f'{out.name}: {mark!r} not in {log.name} (the submission goes anyway)')
 
 
 def _descendants(pid: int) -> list[int]:

@@ -759,10 +759,17 @@ class AgentCore:
         return answers, accepted
 
     def dispatch(self, count: int) -> list[JobRecord]:
-        """Up to ``count`` waiting jobs from the head for the worker (an execution each)."""
+        """Up to ``count`` waiting jobs from the head for the worker (an execution each);
+        when the queue has fewer, jobs received this tick (the inbox, which joins the queue
+        at the finish) go too: a worker does not wait for the finish to get them."""
         if count <= 0 or self.cfg.executor != 'action':
             return []
-        jobs = [j._replace(attempts=j.attempts + 1) for j in self.queue.pop_head(count)]
+        taken = self.queue.pop_head(count)
+        if len(taken) < count and self._inbox:
+            more = count - len(taken)
+            taken += self._inbox[:more]
+            del self._inbox[:more]
+        jobs = [j._replace(attempts=j.attempts + 1) for j in taken]
         for j in jobs:
             self._running[j.id] = (j, self._tick_now)
         self.counters['jobs_dispatched'] += len(jobs)

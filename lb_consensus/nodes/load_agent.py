@@ -491,6 +491,8 @@ class LoadAgent(Node):
         reply.header.stamp = self.get_clock().now().to_msg()
         self._send(self._publisher(TransferAck, topics.transfer_ack_topic(int(msg.sender))),
                    reply)
+        if ack.accepted and self.real is not None:
+            self.real.dispatch()  # an idle worker takes the jobs now, not at the finish
 
     def _send(self, pub, msg) -> None:
         """Publish now, or, with a journal, after the next commit."""

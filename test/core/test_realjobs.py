@@ -162,3 +162,17 @@ def test_a_stopping_agent_refuses_new_transfers_and_pulls_nothing():
     job = submit(core(agent=1), [('x', 1.0, b'')])[1][0]
     ack = c.on_transfer(4, 3, 0, 0, [job], 0)
     assert not ack.accepted and ack.reason == 'agent stopping' and c.queued_ids() == []
+
+
+def test_an_idle_worker_takes_jobs_received_before_the_finish_and_each_runs_once():
+    c = core(agent=3)  # agent 3 hears 4 in six_node
+    jobs = submit(core(agent=4), [(f't{i}', 1.0, b'') for i in range(3)])[1]
+    assert c.on_transfer(4, 3, 0, 0, jobs, 0).accepted  # tick 0, before 3's finish
+    assert len(c.queue) == 0 and len(c._inbox) == 3  # not in the queue before the finish
+    run = c.dispatch(2)
+    assert [j.key for j in run] == ['t0', 't1'] and c.running_ids == [j.id for j in run]
+    c.finish(0, TickActions(step_size=0.1))  # the rest joins the queue, once
+    assert c.queued_ids() == [jobs[2].id] and c.dispatch(5)[0].key == 't2'
+    assert sorted(places(c)) == sorted(j.id for j in jobs)
+    assert c.on_transfer(4, 3, 0, 0, jobs, 0).duplicate  # a resend: nothing twice
+    assert sorted(places(c)) == sorted(j.id for j in jobs)
