@@ -105,7 +105,7 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
              ) -> dict[str, Any]:
     """One lb-launch run with one lb-submit of ``jobs``; the summary of both (and the bag's
     counts)."""
-    env = {**os.environ, 'ROS_DOMAIN_ID': domain,
+    env = {**os.environ, 'ROS_DOMAIN_ID': domain, 'PYTHONUNBUFFERED': '1',  # logs as they come
            'ROS_AUTOMATIC_DISCOVERY_RANGE': os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE',
                                                           'LOCALHOST')}
     out = work / name
@@ -122,11 +122,14 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
                                     cwd=REPO, start_new_session=True)
         try:
             _wait_ready(out, '--central' in launch, launcher)
-            sub = subprocess.run(_bin('lb-submit') + [str(jobs), '--wait', '--json',
-                                                      '--no-progress', '--discovery-timeout',
-                                                      '60', '--timeout', str(duration), *submit],
-                                 capture_output=True, text=True, env=env, cwd=REPO,
-                                 timeout=duration + 120)
+            _log(f'{name}: submitting')
+            with open(out / 'submit.json', 'w') as sout, open(out / 'submit.err', 'w') as serr:
+                subprocess.run(_bin('lb-submit') + [str(jobs), '--wait', '--json', '--progress',
+                                                    '--discovery-timeout', '60', '--timeout',
+                                                    str(duration), *submit],
+                               stdout=sout, stderr=serr, env=env, cwd=REPO,
+                               timeout=duration + 120)
+            _log(f'{name}: lb-submit done')
         finally:
             if launcher.poll() is None:
                 launcher.send_signal(signal.SIGINT)
@@ -141,12 +144,11 @@ def run_case(*, name: str, launch: list[str], submit: list[str], jobs: Path, wor
                         pass
                 launcher.wait()
     res: dict[str, Any] = {'case': name, 'wall_s': round(time.monotonic() - t0, 1)}
-    (out / 'submit.json').write_text(sub.stdout)
-    (out / 'submit.err').write_text(sub.stderr)
     try:
-        summary = json.loads(sub.stdout)
-    except json.JSONDecodeError:
-        return {**res, 'error': (sub.stderr.strip().splitlines() or ['no output'])[-1]}
+        summary = json.loads((out / 'submit.json').read_text())
+    except (OSError, json.JSONDecodeError):
+        err = (out / 'submit.err').read_text(errors='replace').strip().splitlines()
+        return {**res, 'error': (err or ['no output'])[-1]}
     res.update({k: summary.get(k) for k in ('accepted', 'succeeded', 'failed', 'duplicates',
                                              'waiting', 'makespan_s', 'sojourn_p50_s',
                                              'sojourn_p95_s', 'ok')})
@@ -164,7 +166,7 @@ def _wait_ready(out: Path, central: bool, launcher: subprocess.Popen) -> None:
     """Until the run is up (its tick 0 in the launcher's log; the dispatcher: all six
     workers seen), so every case's makespan starts with a working system; at most 180 s."""
     log, mark = ((out / 'bag.logs' / 'central_dispatcher.log', 'workers ready: 6 of 6')
-                 if central else (out / 'launch.log', 'tick 0/'))
+                 if central else (out / 'launch.log', 'started the run after'))
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and launcher.poll() is None:
         if log.exists() and mark in log.read_text(errors='replace'):
@@ -177,7 +179,8 @@ def _descendants(pid: int) -> list[int]:
     table = proc_table()
     out, todo = [], [pid]
     while todo:
-        kids = [p for p, parent in table.items() if parent == todo.pop()]
+        pid = todo.pop()
+        kids = [p for p, parent in table.items() if parent == pid]
         out += kids
         todo += kids
     return out
@@ -302,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue  # one queue: where the jobs are submitted does not matter
             name = f'{policy}_{where}' if key != 'c' else policy
             _log(f'case {name} ({args.jobs} jobs, bound {bound:.1f} s)')
-            duration = (slow if key == 'b' and where == 'agent_0' else 3 * bound) + 60
+            duration = (slow if key == 'b' and where == 'agent_0' else 3 * bound) + 120
             res = run_case(name=name, launch=flags, submit=sub, jobs=jobs, work=work,
                            domain=_domain(k), duration=duration)
             res.update(policy=policy, submission=where)

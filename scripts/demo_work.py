@@ -18,8 +18,8 @@ lb-submit, and lb-analyze reports their timeline.
 5. ``lb-analyze OUT/bag --out OUT/report`` (the report with the per-agent job timeline
    ``jobs_gantt.png``, utilisation, sojourn); OUT/summary.json has lb-submit's summary and the
    analysis' ``real_jobs``;
-6. the same jobs through a central dispatcher (:func:`central_run`): skipped while lb-launch
-   has no ``--central`` option.
+6. the same jobs through the central dispatcher (:func:`central_run`, ``lb-launch
+   --central``): lb-submit's makespan and sojourn beside the consensus run's.
 
 Prints where the report is and the makespan, sojourn and utilisation per agent. Exit code 0
 when every job succeeded and the bag balances, 1 otherwise, 2 on a bad option. Each child's
@@ -171,7 +171,9 @@ def run_jobs(out: Path, jobs: Path, timeout: float,
                      '--bag', str(out / 'bag'), *launch_extra], logs / 'launch.log')
     workers = start_workers(logs)
     try:
-        if not launch.tick0.wait(120.0):
+        if '--central' in launch_extra:
+            _wait_central(out / 'bag.logs' / 'central_dispatcher.log', launch)
+        elif not launch.tick0.wait(120.0):
             raise SystemExit(f'demo_work: the run did not start; see {logs / "launch.log"}')
         with open(out / 'submit.json', 'w') as sout, open(logs / 'submit.log', 'w') as serr:
             sub = subprocess.run([executable('lb-submit'), str(jobs), '--agents', '0',
@@ -187,6 +189,18 @@ def run_jobs(out: Path, jobs: Path, timeout: float,
                          f'see {logs / "submit.log"}')
     return {'submit': summary, 'submit_exit': sub.returncode, 'launch_exit': code,
             'worker_exits': worker_codes}
+
+
+def _wait_central(log: Path, launch: Launch, timeout: float = 120.0) -> None:
+    """Until the central dispatcher has seen every worker (its log says so)."""
+    mark = f'workers ready: {AGENTS} of {AGENTS}'
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and launch.proc.poll() is None:
+        if log.exists() and mark in log.read_text(errors='replace'):
+            return
+        time.sleep(0.1)
+    raise SystemExit(f'demo_work: the central dispatcher did not see its {AGENTS} workers; '
+                     f'see {log}')
 
 
 def analyze(out: Path) -> dict[str, Any]:
@@ -215,16 +229,13 @@ def central_available() -> bool:
 
 
 def central_run(out: Path, jobs: Path, timeout: float) -> dict[str, Any] | None:
-    """HOOK: the same jobs through a central dispatcher (``lb-launch ... --central``), into
-    out/central (its bag and report); None (skipped) while lb-launch has no ``--central``.
-    When the option lands, check that its run is analysed as below (real_jobs in the bag)."""
+    """The same jobs through the central dispatcher (``lb-launch ... --central``: one
+    queue, each worker takes the next job when free), into out/central; its lb-submit
+    summary (a central run records no bag). None (skipped) if lb-launch lacks the option."""
     if not central_available():
-        print('demo_work: central dispatcher: skipped (lb-launch has no --central option yet)')
+        print('demo_work: central dispatcher: skipped (lb-launch has no --central option)')
         return None
-    where = out / 'central'
-    run = run_jobs(where, jobs, timeout, ('--central',))
-    run['real_jobs'] = analyze(where)['real_jobs']
-    return run
+    return run_jobs(out / 'central', jobs, timeout, ('--central',))
 
 
 # -- output -----------------------------------------------------------------------------------
@@ -245,10 +256,10 @@ def print_summary(out: Path, rj: dict[str, Any], central: dict[str, Any] | None)
         print(f'  agent {a["agent"]}: {a["jobs_run"]:4d} jobs, busy {a["busy_s"]:7.2f} s, '
               f'utilisation {_f(None if u is None else 100 * u, " %")}')
     if central is not None:
-        c = central['real_jobs']
-        print(f'demo_work: central dispatcher: makespan {_f(c["makespan_s"])}, sojourn p50 '
-              f'{_f(c["sojourn"]["p50_s"])}, p95 {_f(c["sojourn"]["p95_s"])} '
-              f'(report {out / "central" / "report" / "report.html"})')
+        c = central['submit']
+        print(f'demo_work: central dispatcher: {c["succeeded"]} of {c["accepted"]} succeeded, '
+              f'makespan {_f(c["makespan_s"])}, sojourn p50 {_f(c["sojourn_p50_s"])}, p95 '
+              f'{_f(c["sojourn_p95_s"])} (lb-submit\'s figures; logs in {out / "central"})')
     print(f'demo_work: report {out / "report" / "report.html"} (jobs_gantt.png, '
           f'productivity.png and report.md beside it; summary {out / "summary.json"})')
 

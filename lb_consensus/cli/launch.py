@@ -183,16 +183,23 @@ def options() -> Parser:
 
 class _sigterm_interrupts:
     """SIGTERM stops the run as Ctrl-C does (KeyboardInterrupt: the children are stopped, the
-    bag closed); a second SIGTERM while it stops is ignored. The old handler afterwards."""
+    bag closed); a second SIGTERM while it stops is ignored. SIGINT stops it also when it was
+    started with SIGINT ignored (a background job of a shell script: ``lb-launch ... &``
+    there would not stop on SIGINT, nor would its children). The old handlers afterwards."""
 
     def __enter__(self) -> None:
         self.old = None
+        self.old_int = None
         if threading.current_thread() is threading.main_thread():
             self.old = signal.signal(signal.SIGTERM, _interrupt)
+            if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+                self.old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def __exit__(self, *exc: object) -> None:
         if self.old is not None:
             signal.signal(signal.SIGTERM, self.old)
+        if self.old_int is not None:
+            signal.signal(signal.SIGINT, self.old_int)
 
 
 def _interrupt(signum: int, frame: Any) -> None:
@@ -500,7 +507,7 @@ class _Launch:
         shown = 0.0
         try:
             while time.monotonic() < end and any(procs[k].poll() is None for k in agents):
-                self.executor.spin_once(timeout_sec=0.1)
+                _spin_once(self.executor, self.context)
                 if time.monotonic() - shown >= 0.5 and view.agents():
                     printer.update(progress_line(view.progress()))
                     shown = time.monotonic()
@@ -528,7 +535,7 @@ class _Launch:
         print(f'lb-launch: central_dispatcher and {len(workers)} workers started; the run '
               f'ends in {ticks * self.tick_period:g} s', flush=True)
         while time.monotonic() < end and self.procs['central_dispatcher'].poll() is None:
-            self.executor.spin_once(timeout_sec=0.1)
+            _spin_once(self.executor, self.context)
             self._kill_due(kills, start, printer)
             if self.args.restart:
                 _restart_crashed(self.procs, workers, self.plan, self.outs, self.restarts,
@@ -606,10 +613,24 @@ def _wait_for_start(node, executor, kind, qos, *, timeout: float, procs,
             if failed:
                 raise LaunchError(f'{failed[0]} exited with code {procs[failed[0]].returncode} '
                                   f'before the start: {_last_line(logs / (failed[0] + ".log"))}')
-            executor.spin_once(timeout_sec=0.1)
+            _spin_once(executor, node.context)
     finally:
         node.destroy_subscription(sub)
     return stamp_to_ns(got[0].start_time), int(got[0].ticks), float(got[0].tick_period)
+
+
+def _spin_once(executor: Any, context: Any) -> None:
+    """One spin of the launcher's executor (0.1 s at most). Ctrl-C (SIGINT) is a
+    KeyboardInterrupt also when rclpy's signal handler took it and shut the context down
+    instead (which one runs depends on where the signal lands): the run stops either way."""
+    from rclpy.executors import ExternalShutdownException
+
+    if not context.ok():
+        raise KeyboardInterrupt
+    try:
+        executor.spin_once(timeout_sec=0.1)
+    except ExternalShutdownException:
+        raise KeyboardInterrupt from None
 
 
 def _last_line(log: Path) -> str:

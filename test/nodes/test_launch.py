@@ -178,3 +178,39 @@ def test_random_links_in_agent_hosts_hear_every_open_link(ros_env, tmp_path):
     assert stale < 0.005 * used, (used, stale)
     led = analysis.ledger(analysis.load_run(bag))
     assert led['kind'] == 'jobs' and led['balanced'], led['problems'][:3]
+
+
+@pytest.mark.timeout(240)
+def test_sigint_during_the_run_stops_it_and_closes_the_bag(ros_env, tmp_path):
+    """SIGINT in the middle of a run stops it, its children, and the bag is complete: also
+    for a launcher started with SIGINT ignored (``lb-launch ... &`` in a shell script), as
+    the benchmarks and demos start it."""
+    import signal
+    import threading
+    import time
+
+    from lb_consensus import bags
+
+    proc = subprocess.Popen([str(VENV_BIN / 'lb-launch'), str(REPO / 'config' / 'six_node.yaml'),
+                             '--mode', 'jobs', '--duration', '300', '--bag', str(tmp_path / 'b')],
+                            env={**ros_env, 'PYTHONUNBUFFERED': '1'}, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 150
+        while not any(line.startswith('tick ') and not line.startswith('tick 0/')
+                      for line in list(lines)):  # in the run, past tick 0
+            assert proc.poll() is None and time.monotonic() < deadline, ''.join(lines)[-3000:]
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)  # not the 300 s of the run
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(10)
+    assert proc.returncode == 130, ''.join(lines)[-3000:]
+    assert bags.is_complete(tmp_path / 'b')
