@@ -133,6 +133,7 @@ class Assumptions(TypedDict):
     A2d: DelayAssumption  # delays within max_delay
     A3: A3Assumption  # spanning tree (nominal scenario)
     step: StepAssumption  # alpha < 1 / d_max (protocol variant, nominal)
+    fixed_p: Assumption  # every published p_i the scenario's (not so with measured p)
     inside: bool  # no holds is False (None counts as inside)
 
 
@@ -294,6 +295,26 @@ def _assumptions(run: Run, est: Estimates, models: Models) -> Assumptions:
     step: StepAssumption = {
         'holds': sc.get('holds'), 'alpha': sc.get('alpha'), 'bound': sc.get('bound'),
         'text': 'alpha < 1 / d_max (protocol variant)'}
-    inside = all(v['holds'] in (True, None) for v in (a1, a2a, a2b, a2c, a2d, a3, step))
+    fixed = _fixed_productivity(run)
+    inside = all(v['holds'] in (True, None) for v in (a1, a2a, a2b, a2c, a2d, a3, step, fixed))
     return {'A1': a1, 'A2a': a2a, 'A2b': a2b, 'A2c': a2c, 'A2d': a2d, 'A3': a3,
-            'step': step, 'inside': bool(inside)}
+            'step': step, 'fixed_p': fixed, 'inside': bool(inside)}
+
+
+def _fixed_productivity(run: Run) -> Assumption:
+    """The models take the scenario's p_i, fixed: does every published p_i equal it? (No
+    for an agent that measures its productivity, ``productivity_source: measured``: then the
+    averaged model's figures do not describe the run.)"""
+    p = run.loads['productivity']
+    nominal = np.asarray(run.scenario.agents.productivity, dtype=float)
+    seen = np.isfinite(p)
+    if not seen.any() or p.shape[1] != nominal.size:
+        return {'holds': None, 'text': 'no published productivity: not checked'}
+    off = np.abs(p - nominal[None, :]) > 1e-9 * np.abs(nominal[None, :])
+    if not (off & seen).any():
+        return {'holds': True, 'text': "every published p_i is the scenario's (fixed)"}
+    lo, hi = np.nanmin(p, axis=0), np.nanmax(p, axis=0)
+    spans = ', '.join(f'{i}: {a:.3g}-{b:.3g}' for i, (a, b) in enumerate(zip(lo, hi)))
+    return {'holds': False, 'text': ('the published p_i vary (measured productivities; '
+                                     f'agent: min-max {spans}): the averaged model assumes '
+                                     "the scenario's fixed p_i and does not describe this run")}

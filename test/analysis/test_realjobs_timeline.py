@@ -152,3 +152,28 @@ def test_a_bag_without_real_jobs_has_no_timeline(tmp_path):
     assert job_timeline(run) is None
     report.write_report(analysis.analyse_run(run, sim_replicas=0), tmp_path / 'out')
     assert not any((tmp_path / 'out' / name).exists() for name in report.REAL_PLOTS)
+
+
+class _SlowingBag(RealBag):
+    """Agent 1 publishes a measured productivity: 1.0, then 0.5 from tick 6."""
+
+    def tick(self, t: int) -> None:
+        self.t, self.k = t, 0
+        for i in range(self.n):
+            w, r = self.waiting[i], self.running[i]
+            p = 0.5 if i == 1 and t >= 6 else 1.0
+            self.b.load(i, t, sum(w.values()) + sum(r.values()), p, jobs_queued=len(w))
+
+
+@pytest.mark.parametrize('slowing', [False, True])
+def test_the_fixed_p_models_are_not_claimed_for_measured_productivities(tmp_path, slowing):
+    rb = (_SlowingBag if slowing else RealBag)(tmp_path / 'bag')
+    for t in range(12):
+        rb.tick(t)
+    rb.close()
+    fixed = _analyse(tmp_path / 'bag')['compare']['assumptions']
+    assert fixed['fixed_p']['holds'] is (not slowing)
+    if slowing:
+        assert not fixed['inside']
+        assert '1: 0.5-1' in fixed['fixed_p']['text'] and 'does not describe' in \
+            fixed['fixed_p']['text']
