@@ -361,8 +361,10 @@ def main(argv: list[str] | None = None) -> int:
             r['none_vs_consensus_at_agent_0'] >= t['consensus_vs_none_at_agent_0'],
         'submit_to_start_p50_under_20_ms': lat < t['submit_to_start_p50_s'],
         'zero_cost_jobs_at_least_1000_per_s': rate >= t['zero_cost_jobs_per_s'],
-        'every_job_succeeded_once': all(c.get('succeeded') == c.get('accepted') == args.jobs
-                                        and not c.get('duplicates') for c in cases),
+        'every_job_succeeded_once': all(
+            c.get('succeeded') == c.get('accepted') and c.get('accepted') and
+            not c.get('duplicates') and not c.get('waiting')
+            for c in [*cases, *extra.values()]),
     }
     report = {
         'setup': {'config': 'config/six_node_real.yaml', 'speeds_per_tick': SPEEDS,

@@ -31,8 +31,8 @@ once. Any other refusal is final and counted by its reason (the first words,
 
 **Results.** ``--wait`` subscribes to ``<NS>/lb/results`` (JobResult; reliable, transient
 local as the agents publish it, so that a writer matched late, an agent discovered late or
-restarted, still delivers the results it keeps (the last 200); a history of 2 x jobs, 1000 to
-100000) before the first batch, waits (up to 5 s) until it has
+restarted, still delivers the results it keeps (the last 10000: ``qos.RESULTS_QOS``); a history
+of 2 x jobs, 1000 to 100000) before the first batch, waits (up to 5 s) until it has
 matched every results writer in the graph, submits, then waits until every accepted key has
 a result, or ``--timeout`` seconds (default 3600) after the last batch. A key's outcome is its
 first success, else its first result; every further result of the key is a duplicate

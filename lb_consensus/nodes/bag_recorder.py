@@ -39,7 +39,7 @@ from lb_consensus.bags import BagError, BagWriter, INTERFACE_PACKAGE, make_qos
 from lb_consensus.nodes import topics
 from lb_consensus.nodes.common import declare, ParameterError, ParameterRecord, run_node, \
     stamp_to_ns
-from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RUN_CONTROL_QOS
+from lb_consensus.nodes.qos import CONTROL_QOS, LOAD_QOS, RESULTS_QOS, RUN_CONTROL_QOS
 
 __all__ = ['BagRecorder', 'ParameterError', 'RECORDED_PACKAGES', 'main']
 
@@ -206,7 +206,8 @@ class BagRecorder(Node):
     @staticmethod
     def _qos_for(topic: str, offered: list[QoSProfile]) -> QoSProfile:
         """The project's profile for ``topic``, adapted so that it matches every publisher."""
-        base = LOAD_QOS if topic.endswith(_PERIODIC_SUFFIXES) else CONTROL_QOS
+        base = (LOAD_QOS if topic.endswith(_PERIODIC_SUFFIXES) else
+                RESULTS_QOS if topic.endswith(topics.RESULTS_TOPIC) else CONTROL_QOS)
         durability = (DurabilityPolicy.TRANSIENT_LOCAL
                       if offered and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL
                                          for p in offered)

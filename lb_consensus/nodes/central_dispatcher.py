@@ -61,7 +61,7 @@ from lb_consensus.core.realjobs import check_submission, job_id, Limits
 from lb_consensus.nodes import topics
 from lb_consensus.nodes.common import declare, declare_scenario, ns_to_stamp, \
     ParameterError, ParameterRecord, run_node, stamp_to_ns
-from lb_consensus.nodes.qos import CONTROL_QOS
+from lb_consensus.nodes.qos import RESULTS_QOS
 
 __all__ = ['CentralDispatcher', 'main']
 
@@ -131,7 +131,7 @@ class CentralDispatcher(Node):
                         for i in range(n)]
         self.status_topics = [self.resolve_topic_name(topics.execute_action(i)) +
                               '/_action/status' for i in range(n)]
-        self.pub_results = self.create_publisher(JobResult, topics.RESULTS_TOPIC, CONTROL_QOS)
+        self.pub_results = self.create_publisher(JobResult, topics.RESULTS_TOPIC, RESULTS_QOS)
         self.create_service(SubmitJobs, topics.submit_service(self.agent_id), self.on_submit)
         self.create_timer(CHECK_S, self.check_workers)
         ParameterRecord(self)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['LOAD_QOS', 'CONTROL_QOS', 'RUN_CONTROL_QOS', 'TUNING_QOS', 'PARAMETERS_QOS',
-           'DIAGNOSTICS_QOS']
+__all__ = ['LOAD_QOS', 'CONTROL_QOS', 'RESULTS_QOS', 'RUN_CONTROL_QOS', 'TUNING_QOS',
+           'PARAMETERS_QOS', 'DIAGNOSTICS_QOS', 'RESULTS_DEPTH']
 
 # Loads are periodic state: the newest few matter. Reliable so that a recorder and an
 # analysis see every tick on a healthy link; a best-effort reader still matches. Transient
@@ -24,6 +24,19 @@ LOAD_QOS = QoSProfile(
 CONTROL_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=200,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+
+# Job results (lb/results): as CONTROL_QOS, with room for a burst. An agent publishes a
+# tick's results at once after its commit (hundreds in one tick with many short jobs, or
+# after a stall); a keep-last writer of depth 200 then overwrites results a slow reader (a
+# Python lb-submit) has not acknowledged yet, and the client never hears of those jobs.
+# 10000 results (~3 MB) per writer; a late joiner gets that many old ones (and skips them).
+RESULTS_DEPTH = 10_000
+RESULTS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=RESULTS_DEPTH,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )

@@ -39,7 +39,7 @@ from lb_consensus.core.realjobs import Limits
 from lb_consensus.nodes import topics
 from lb_consensus.nodes.common import ns_to_stamp, ParameterError, stamp_to_ns
 from lb_consensus.nodes.load_agent import jobs_to_msg  # (load_agent imports this lazily)
-from lb_consensus.nodes.qos import CONTROL_QOS
+from lb_consensus.nodes.qos import CONTROL_QOS, RESULTS_QOS
 
 if TYPE_CHECKING:
     from lb_consensus.nodes.load_agent import LoadAgent
@@ -60,7 +60,7 @@ class RealJobs:
         self.default_cost = float(agent._param(
             'default_cost', 1.0, 'cost of a submitted job without one (work units)', float,
             positive=True))
-        self._pub_results = agent.create_publisher(JobResult, topics.RESULTS_TOPIC, CONTROL_QOS)
+        self._pub_results = agent.create_publisher(JobResult, topics.RESULTS_TOPIC, RESULTS_QOS)
         self._pub_submitted = agent.create_publisher(JobArrivals, topics.submitted_topic(i),
                                                      CONTROL_QOS)
         self._pub_started = agent.create_publisher(JobsCompleted, topics.started_topic(i),
