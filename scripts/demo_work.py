@@ -42,6 +42,10 @@ import threading
 import time
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from lb_consensus.cli.faults_real import stop_workers  # noqa: E402
+from lb_consensus.nodes import launch_plan  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / 'config' / 'six_node_real.yaml'
 AGENTS = 6  # six_node_real
@@ -56,14 +60,10 @@ MIB = 1024 * 1024
 
 def executable(name: str) -> str:
     """A console script of this venv (next to the interpreter), else one on PATH."""
-    here = Path(sys.executable).parent / name
-    if here.exists():
-        return str(here)
-    found = shutil.which(name)
-    if found is None:
-        raise SystemExit(f'demo_work: {name} not found next to {sys.executable} or on PATH; '
-                         'run `make setup`')
-    return found
+    try:
+        return launch_plan.executable(name)
+    except launch_plan.LaunchError as err:
+        raise SystemExit(f'demo_work: {err}') from None
 
 
 # -- the inputs -----------------------------------------------------------------------------
@@ -142,21 +142,6 @@ def start_workers(logs: Path) -> list[subprocess.Popen]:
                  'timeout_s:=60.0'], stdout=log, stderr=subprocess.STDOUT,
                 start_new_session=True))
     return procs
-
-
-def stop_workers(procs: list[subprocess.Popen]) -> list[int]:
-    """SIGTERM, then (after 10 s) SIGKILL; their exit codes."""
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    end = time.monotonic() + 10.0
-    for p in procs:
-        try:
-            p.wait(timeout=max(0.1, end - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-    return [p.returncode for p in procs]
 
 
 def run_jobs(out: Path, jobs: Path, timeout: float,

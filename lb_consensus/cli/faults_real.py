@@ -60,8 +60,8 @@ from lb_consensus.nodes.launch_plan import executable
 if TYPE_CHECKING:
     from lb_consensus.cli.faults import _Launch
 
-__all__ = ['REAL_CASES', 'REAL_CONFIG', 'SPECS', 'Spec', 'run_real_case', 'bad_input_lines',
-           'sleep_jobs']
+__all__ = ['REAL_CASES', 'REAL_CONFIG', 'SPECS', 'Spec', 'run_real_case', 'stop_workers',
+           'bad_input_lines', 'sleep_jobs']
 
 REPO = Path(__file__).resolve().parents[2]
 REAL_CONFIG = REPO / 'config' / 'six_node_real.yaml'
@@ -246,7 +246,7 @@ def _command_workers(n: int, work: Path, env: dict) -> list[subprocess.Popen]:
     return procs
 
 
-def _stop_workers(procs: list[subprocess.Popen]) -> list[int | None]:
+def stop_workers(procs: list[subprocess.Popen]) -> list[int | None]:
     """SIGTERM, then (after 10 s) SIGKILL; their exit codes."""
     for p in procs:
         if p.poll() is None:
@@ -372,7 +372,7 @@ def run_real_case(case: str, out: Path, *, config: Path = REAL_CONFIG,
         code = launch.wait(duration + 120.0)
     finally:
         _end_launch(launch)
-        worker_codes = _stop_workers(workers)
+        worker_codes = stop_workers(workers)
     ana = _analyze(work, env)
     result = _judge(case, summary, ana, expect)
     _case_checks(case, work, result, ana, expect, sub=sub, victim=victim,
