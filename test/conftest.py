@@ -6,6 +6,7 @@ import contextlib
 import itertools
 import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 import time
@@ -14,6 +15,12 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 VENV_BIN = Path(sys.executable).parent
+
+# Run as a background job of a script (`make test &`), pytest and every process it starts
+# would ignore SIGINT, and the tests that stop a command with SIGINT (Ctrl-C) would fail for
+# how the suite was started: SIGINT handled here, so the children start with the default.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # Domains 10..99, starting from the run's ROS_DOMAIN_ID (make test picks one per run), so two
 # tests never share a domain within a run and two runs rarely do.

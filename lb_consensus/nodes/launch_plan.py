@@ -203,14 +203,20 @@ def plan(scenario: Scenario, config: Path, *, per_process: int, mode: str | None
     if start is not None and not central:
         _coordinator(p, start, bag is not None, args)
     if executor == 'sleep':  # after the coordinator: workers do not read lb/control
-        for i in (list(range(scenario.n)) if agents is None else agents):
-            speed = float(scenario.agents.productivity[i]) / float(tick_period)
-            p.add(f'worker_{i}', [executable('sleep_worker'), '--ros-args', *head, '-r',
-                                  f'__node:=worker_{i}', '-p', f'agent_id:={i}', '-p',
-                                  f'speed:={speed!r}', '-p',
-                                  f'max_goals:={max(int(worker_concurrency), 16)}', '-p',
-                                  f'parallel:={int(worker_concurrency)}'])
+        _sleep_workers(p, scenario, agents, float(tick_period), int(worker_concurrency), head)
     return p
+
+
+def _sleep_workers(p: Plan, scenario: Scenario, agents: list[int] | None, tick_period: float,
+                   concurrency: int, head: list[str]) -> None:
+    """A sleep_worker per agent (of this host), of speed p_i / tick period, running
+    ``concurrency`` goals at once (the agents' prefetched one waits there)."""
+    for i in (list(range(scenario.n)) if agents is None else agents):
+        speed = float(scenario.agents.productivity[i]) / tick_period
+        p.add(f'worker_{i}', [executable('sleep_worker'), '--ros-args', *head, '-r',
+                              f'__node:=worker_{i}', '-p', f'agent_id:={i}', '-p',
+                              f'speed:={speed!r}', '-p', f'max_goals:={max(concurrency, 16)}',
+                              '-p', f'parallel:={concurrency}'])
 
 
 def _coordinator(p: Plan, start: Start, recorder: bool,
