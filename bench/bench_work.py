@@ -30,7 +30,7 @@ the workers only), jobs moved between agents per job (the ledger's), jobs per ag
 Two more cases measure the real-job path itself: ``latency``: 300 tiny jobs (1e-6 work
 units) one per call to the six idle agents in turn; submit-to-start = the worker's start
 stamp minus the agent's acceptance stamp (JobResult), p50 / p95; ``throughput``: 6000 tiny
-jobs in calls of 100 to all six agents (``worker_batch`` 50: a goal carries up to 50 jobs),
+jobs in calls of 500 to all six agents (``worker_batch`` 100: a goal carries up to 100),
 jobs per second from the first call to the last result.
 
 The ``targets`` object holds the issue's targets as booleans. Prints the JSON, writes it to
@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
             k += 1
     extra: dict[str, Any] = {}
     params = work / 'batch.yaml'
-    params.write_text('/**:\n  ros__parameters:\n    worker_batch: 50\n')
+    params.write_text('/**:\n  ros__parameters:\n    worker_batch: 100\n')
     if 'latency' in wanted:
         tiny = work / 'tiny.jsonl'
         make_jobs(300, 0.0, 1, tiny, cost=1e-6)
@@ -332,8 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         many = work / 'many.jsonl'
         count = 1200 if args.quick else 6000
         make_jobs(count, 0.0, 2, many, cost=1e-6)
-        _log(f'case throughput ({count} tiny jobs, calls of 100, worker_batch 50)')
-        res = run_case(name='throughput', launch=[], submit=['--batch', '100'], jobs=many,
+        _log(f'case throughput ({count} tiny jobs, calls of 500, worker_batch 100)')
+        res = run_case(name='throughput', launch=[], submit=['--batch', '500'], jobs=many,
                        work=work, domain=_domain(k), duration=120, bag=False, params=params)
         if res.get('makespan_s'):
             res['jobs_per_s'] = (res.get('succeeded') or 0) / res['makespan_s']
