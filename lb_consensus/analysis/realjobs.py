@@ -38,7 +38,6 @@ from dataclasses import dataclass, field
 from typing import TypedDict
 
 import numpy as np
-import yaml
 
 from lb_consensus.analysis.ledger import JobStates, ledger_states
 from lb_consensus.analysis.run import job_name, RealRecords, Run
@@ -510,22 +509,11 @@ def _start_bars(real: RealRecords, ended: set[int],
 
 def _param_concurrency(run: Run) -> dict[int, int]:
     """agent -> its worker_concurrency, from the bag's first NodeParameters of each node."""
-    out: dict[int, int] = {}
-    for text in run.initial_parameters.values():
-        try:
-            stack = [yaml.safe_load(text)]
-        except yaml.YAMLError:
-            continue
-        while stack:
-            node = stack.pop()
-            if not isinstance(node, dict):
-                continue
-            p = node.get('ros__parameters')
-            if isinstance(p, dict) and isinstance(p.get('agent_id'), int) and \
-                    isinstance(p.get('worker_concurrency'), int):
-                out[int(p['agent_id'])] = max(1, int(p['worker_concurrency']))
-            stack.extend(v for k, v in node.items() if k != 'ros__parameters')
-    return out
+    from lb_consensus.analysis.segments import parameter_sections
+
+    return {int(p['agent_id']): max(1, int(p['worker_concurrency'])) for p in parameter_sections(
+        run.initial_parameters.values(), lambda p: isinstance(p.get('agent_id'), int) and
+        isinstance(p.get('worker_concurrency'), int))}
 
 
 def _most_at_once(start: np.ndarray, end: np.ndarray) -> int:

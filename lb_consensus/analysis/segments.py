@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 import math
-from typing import Any, TypedDict
+from typing import Any, Callable, Iterable, TypedDict
 
 import numpy as np
 import yaml
@@ -57,7 +57,8 @@ from lb_consensus.analysis.run import Run, Tuning
 from lb_consensus.core import measures, theory
 from lb_consensus.core.scenario import Arrivals, Scenario, ScenarioError, StepKind, StepSize
 
-__all__ = ['LateSwitch', 'Segment', 'SegmentModel', 'segment_scenario', 'segments']
+__all__ = ['LateSwitch', 'Segment', 'SegmentModel', 'parameter_sections', 'segment_scenario',
+           'segments']
 
 _FIELDS = ('step_size', 'redistribution', 'fault_drop', 'fault_duplicate')
 
@@ -144,9 +145,10 @@ def _in_effect(first: _Params, tunings: tuple[Tuning, ...], tick: int) -> _Param
 
 # -- the first segment's parameters: the scenario and the agents' NodeParameters -----------
 
-def _agent_sections(texts: list[str]) -> list[dict[str, Any]]:
-    """The ``ros__parameters`` of every section (of the parameter files ``texts``) that
-    has one of the agent's run-wide parameters (an agent_host has one per agent)."""
+def parameter_sections(texts: Iterable[str], keep: Callable[[dict[str, Any]], bool]
+                       ) -> list[dict[str, Any]]:
+    """The ``ros__parameters`` of every section (of the parameter files ``texts``, at any
+    depth) for which ``keep`` holds; a text that is not YAML is skipped."""
     out: list[dict[str, Any]] = []
     for text in texts:
         try:
@@ -158,12 +160,17 @@ def _agent_sections(texts: list[str]) -> list[dict[str, Any]]:
             if not isinstance(node, dict):
                 continue
             params = node.get('ros__parameters')
-            if isinstance(params, dict) and any(k in params for k in
-                                                ('redistribution', 'fault_drop',
-                                                 'fault_duplicate')):
+            if isinstance(params, dict) and keep(params):
                 out.append(params)
             stack.extend(v for k, v in node.items() if k != 'ros__parameters')
     return out
+
+
+def _agent_sections(texts: list[str]) -> list[dict[str, Any]]:
+    """The sections that have one of the agent's run-wide parameters (an agent_host has one
+    per agent)."""
+    return parameter_sections(texts, lambda p: any(
+        k in p for k in ('redistribution', 'fault_drop', 'fault_duplicate')))
 
 
 def _flag(v: Any) -> bool | None:
